@@ -1,0 +1,24 @@
+# Quick start: `make demo` (sets up .venv and runs the demo), `make test` (sets up and runs the tests).
+PY ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+
+$(STAMP): pyproject.toml
+	test -x $(BIN)/python || $(PY) -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip
+	$(BIN)/pip install -q torch==2.13.0
+	$(BIN)/pip install -q -e '.[test]'
+	touch $(STAMP)
+
+setup: $(STAMP)
+
+demo: $(STAMP)
+	$(BIN)/python -m closed_loop.collect --out out/demo_data --episodes 6 --seed 1000 --workers 2
+	$(BIN)/python -m perception.viz --data out/demo_data --out out/demo_grid.png
+	@echo "overlay grid written to out/demo_grid.png"
+
+test: $(STAMP)
+	$(BIN)/python -m pytest
+
+.PHONY: setup demo test
