@@ -1,0 +1,110 @@
+import math
+
+import numpy as np
+import pytest
+
+from perception.camera import CameraRig, Intrinsics, Mount, PinholeCamera, carla_camera, default_rig
+from perception.contour import fill_polygons, rasterize_ego_polygons
+
+
+def _ground_points_in_view(rig, n=4000, seed=0):
+    rng = np.random.default_rng(seed)
+    pts = np.stack([rng.uniform(-60, 60, n), rng.uniform(-60, 60, n)], 1)
+    px, ok = rig.project(pts)
+    return pts[ok], px[ok]
+
+
+def test_round_trip_default_rig_below_1e6_m():
+    rig = default_rig()
+    pts, px = _ground_points_in_view(rig)
+    assert len(pts) > 500
+    back, ok = rig.backproject(px, max_range=200.0)
+    assert ok.all()
+    assert np.abs(back - pts).max() < 1e-6
+
+
+def test_round_trip_rolled_explicit_intrinsics():
+    cam = PinholeCamera(Intrinsics(640, 360, 500.0, 480.0, 320.3, 170.1),
+                        Mount(1.2, -0.3, 1.6, math.radians(5), math.radians(4), math.radians(2)))
+    rig = CameraRig((cam,))
+    pts, px = _ground_points_in_view(rig, seed=1)
+    back, ok = rig.backproject(px, max_range=500.0)
+    assert ok.all() and np.abs(back - pts).max() < 1e-6
+
+
+def test_axes_and_validity():
+    cam = PinholeCamera(Intrinsics.from_fov(128, 96, 60.0), Mount(0, 0, 1.5, 0, 0, 0))
+    # a point straight ahead at camera height lands on the principal point
+    px, ok = cam.project(np.array([[10.0, 0.0, 1.5]]))
+    assert ok[0] and np.allclose(px[0], [63.5, 47.5])
+    # left of the axis -> smaller u; below -> larger v
+    px, _ = cam.project(np.array([[10.0, 1.0, 1.5], [10.0, 0.0, 0.5]]))
+    assert px[0, 0] < 63.5 and px[1, 1] > 47.5
+    # behind the camera: invalid, NaN
+    px, ok = cam.project(np.array([[-5.0, 0.0, 0.0]]))
+    assert not ok[0] and np.isnan(px).all()
+    # above the horizon: no ground hit; beyond range: invalid, clipped keeps the azimuth
+    back, ok = cam.backproject(np.array([[63.5, 10.0], [63.5, 48.0]]), max_range=20.0)
+    assert not ok.any()
+    back, ok = cam.backproject(np.array([[30.0, 10.0]]), max_range=20.0, clip=True)
+    assert not ok[0] and abs(np.linalg.norm(back[0]) - 20.0) < 1e-9 and back[0, 1] > 0
+
+
+def test_default_rig_sees_about_180_degrees():
+    rig = default_rig()
+    assert (rig.height, rig.width) == (96, 384)
+    angles = np.radians(np.arange(-88, 89, 2.0))
+    pts = 20.0 * np.stack([np.cos(angles), np.sin(angles)], 1)
+    px, ok = rig.project(pts)
+    assert ok.all()
+    # stitched left to right: a point to the left (positive angle) has the smaller u
+    assert np.all(np.diff(px[:, 0]) < 0)
+
+
+def test_rig_serialises():
+    rig = default_rig()
+    assert CameraRig.from_dict(rig.to_dict()) == rig
+
+
+def _carla_frames(shared_dir):
+    files = sorted((shared_dir / "reference" / "carla_frames").glob("*.npz"), key=lambda p: int(p.stem))
+    assert len(files) == 36
+    return files
+
+
+def test_carla_reference_masks_reproduced(shared_dir):
+    """Projecting all_bboxes_bev with the paper's camera reproduces mask2 (IoU >= 0.99 on every frame)."""
+    cam = carla_camera()
+    ious = []
+    for f in _carla_frames(shared_dir):
+        d = np.load(f)
+        polys = []
+        for rect in d["all_bboxes_bev"]:
+            ego = np.stack([rect[:, 1], rect[:, 0]], 1)  # file: col 0 left, col 1 forward
+            if (cam.ego_to_camera(ego)[:, 2] <= 0).any():
+                continue  # the source skips rectangles at zero depth
+            px = cam.camera_to_pixels(cam.ego_to_camera(ego))
+            if (np.rint(px[:, 1]) <= 0).any():
+                continue  # ... and those touching the top row
+            polys.append(px)
+        pred = fill_polygons(polys, 288, 256)
+        gt = d["mask2"] > 0.5
+        if int(d["cmd"]) in (4, 5):
+            gt = gt[:, ::-1]  # the source's mirrored masks (README)
+        ious.append((pred & gt).sum() / (pred | gt).sum())
+    assert min(ious) >= 0.99, ious
+
+
+def test_near_plane_clipping_keeps_the_visible_part():
+    """A ground rectangle that starts behind the camera still fills the bottom of the image."""
+    cam = PinholeCamera(Intrinsics.from_fov(128, 96, 60.0), Mount(0, 0, 1.5, 0, math.radians(10), 0))
+    rig = CameraRig((cam,))
+    rect = np.array([[-5.0, -1.0], [30.0, -1.0], [30.0, 1.0], [-5.0, 1.0]])
+    m = rasterize_ego_polygons(rig, [rect])
+    assert m[-1].any() and not m[0].any()
+    # the mask agrees with a dense projection of ground points inside the rectangle
+    xs, ys = np.meshgrid(np.linspace(0.0, 25, 600), np.linspace(-0.8, 0.8, 60))  # well inside
+    px, ok = rig.project(np.stack([xs.ravel(), ys.ravel()], 1))
+    uv = np.rint(px[ok]).astype(int)
+    uv = uv[(uv[:, 0] >= 0) & (uv[:, 0] < 128) & (uv[:, 1] >= 0) & (uv[:, 1] < 96)]
+    assert m[uv[:, 1], uv[:, 0]].mean() > 0.999
