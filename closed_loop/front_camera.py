@@ -23,7 +23,7 @@ from perception.camera import NEAR_PLANE_M, CameraRig, RigConfig, make_rig
 from perception.contour import clip_polygon_near
 from perception.geometry import box_corners, ego_to_world, world_to_ego
 
-# ground classes in the road raster
+# road raster cells are bit sets: ROAD (road surface), MARKING (paint; the road mask ignores it)
 GROUND, ROAD, MARKING = 0, 1, 2
 STRIPE_SPACING, STRIPE_LENGTH, STRIPE_WIDTH = 4.33, 3.0, 0.3  # highway-env's road/graphics.py
 VEHICLE_HEIGHT = 1.5
@@ -115,7 +115,8 @@ def lane_polygons(road_network, step_m: float = 2.0) -> list[tuple[np.ndarray, i
 
 
 class RoadRaster:
-    """A class raster (GROUND/ROAD/MARKING) of the road network in a window around a point, world frame."""
+    """A raster of the road network in a window around a point, world frame: each cell is a bit set of
+    ROAD (the lanes' surface) and MARKING (lane lines, centred on lane edges, so they may overhang)."""
 
     def __init__(self, polygons: list[tuple[np.ndarray, int]], res_m: float, half_m: float):
         self.polygons = polygons
@@ -137,15 +138,18 @@ class RoadRaster:
         x1, y1 = self.origin + 2 * self.half
         b = self.bboxes
         sel = np.nonzero((b[:, 2] >= x0) & (b[:, 0] <= x1) & (b[:, 3] >= y0) & (b[:, 1] <= y1))[0]
-        for cls in (ROAD, MARKING):  # markings on top of road
-            pts = [np.rint((self.polygons[i][0] - self.origin) / self.res * 16).astype(np.int32)
-                   for i in sel if self.polygons[i][1] == cls]
-            for p in pts:
-                cv2.fillPoly(self.grid, [p], int(cls), lineType=cv2.LINE_8, shift=4)
+        layer = np.zeros_like(self.grid)
+        for cls in (ROAD, MARKING):
+            layer[:] = 0
+            for i in sel:
+                if self.polygons[i][1] == cls:
+                    p = np.rint((self.polygons[i][0] - self.origin) / self.res * 16).astype(np.int32)
+                    cv2.fillPoly(layer, [p], 1, lineType=cv2.LINE_8, shift=4)
+            self.grid |= layer * np.uint8(cls)
 
     def lookup(self, points_world: np.ndarray) -> np.ndarray:
-        """(N, 2) world m -> (N,) class; GROUND outside the window."""
-        ij = np.floor((points_world - self.origin) / self.res).astype(np.int64)
+        """(N, 2) world m -> (N,) cell bit sets; GROUND outside the window."""
+        ij = np.rint((points_world - self.origin) / self.res).astype(np.int64)  # cell i is centred at i
         n = self.grid.shape[0]
         ok = (ij[:, 0] >= 0) & (ij[:, 0] < n) & (ij[:, 1] >= 0) & (ij[:, 1] < n)
         out = np.zeros(len(points_world), np.uint8)
@@ -245,14 +249,14 @@ class FrontCamera:
         cls = self.raster.lookup(gw)
         cell = np.floor(gw / c.raster_res_m).astype(np.int64) & 255
         tex = self._texture[cell[:, 1], cell[:, 0]][:, None]
-        col = self._palette[cls] * (1.0 + 0.06 * tex)
+        col = self._palette[np.where(cls & MARKING, MARKING, cls & ROAD)] * (1.0 + 0.06 * tex)
         col = col * (1 - self._ground_fog) + self._haze * self._ground_fog
         img = np.empty((H * W, 3), np.float32)
         img[self.ground_idx] = col
         img[self.sky_idx] = self._sky[self._sky_rows]
         img = img.reshape(H, W, 3)
         road_mask = np.zeros(H * W, bool)
-        road_mask[self.ground_idx] = cls != GROUND
+        road_mask[self.ground_idx] = (cls & ROAD) != 0
         road_mask = road_mask.reshape(H, W)
 
         # vehicles
