@@ -1,0 +1,309 @@
+"""Expert driving logs with the paper's self-supervised corridor labels.
+
+    python -m closed_loop.collect --out DIR --episodes N --seed S [--workers W] [--commands ...]
+                                  [--traffic X] [--randomize-appearance]
+
+Episode i (0-based) drives command `commands[i % len(commands)]` with seed `S + i` in the
+command's scenario (closed_loop.scenarios), rendered frame by frame by the front camera, and is
+written to DIR/ep_{i:06d}.npz (format: perception.data) atomically. Episodes in which the expert
+crashed are dropped from the labels and recorded in DIR/dropped/ep_{i:06d}.json (counted in the
+manifest). A rerun on the same DIR resumes: finished episodes are skipped, and the manifest is
+rebuilt from the files, so more episodes can be added with a larger N.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from perception.commands import COMMANDS, command_id, command_name
+from perception.data import MANIFEST, atomic_write_json, write_episode
+from perception.geometry import relative_poses
+from perception.labels import LabelConfig, make_label
+from perception.metrics import iou, obstacle_overlap, offroad_overlap
+
+from closed_loop.frames import vehicle_world_pose
+from closed_loop.front_camera import FrontCamera, FrontCameraConfig
+
+FORMAT_VERSION = 1
+
+
+@dataclass
+class CollectConfig:
+    seed: int = 0
+    commands: tuple[str, ...] = COMMANDS
+    traffic: float = 1.0
+    randomize_appearance: bool = False
+    # log every k-th policy step, per command, so that commands get similar frame counts
+    frame_stride: dict[str, int] = field(default_factory=lambda: {
+        "turn_left": 2, "turn_right": 2, "go_straight": 2,
+        "follow_lane": 2, "change_lane_left": 1, "change_lane_right": 1})
+    label: LabelConfig = field(default_factory=LabelConfig)
+    camera: FrontCameraConfig = field(default_factory=FrontCameraConfig)
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["commands"] = list(self.commands)
+        return d
+
+
+def episode_job(index: int, cfg: CollectConfig) -> tuple[int, str]:
+    """(episode index, command) of job `index`."""
+    return cfg.seed + index, cfg.commands[index % len(cfg.commands)]
+
+
+def run_episode(index: int, cfg: CollectConfig, out_dir: str) -> dict:
+    """Drive, render and label one episode; write its file (or its drop record). Returns its summary."""
+    from closed_loop.expert import Expert
+    from closed_loop.scenarios import EpisodeMonitor, make_env, scenario_for_command
+
+    seed, command = episode_job(index, cfg)
+    sc = scenario_for_command(command, seed)
+    env = make_env(sc, command, seed, cfg.traffic)
+    u = env.unwrapped
+    cam_cfg = replace(cfg.camera, appearance=replace(cfg.camera.appearance, randomize=cfg.randomize_appearance))
+    cam = FrontCamera(cam_cfg)
+    cam.reset(u.road, seed)
+    expert = Expert(env, command, sc)
+    mon = EpisodeMonitor.start(env, sc, command)
+    stride = int(cfg.frame_stride.get(command, 1))
+    dt = sc.dt
+    horizon = int(math.ceil(cfg.label.horizon_s / dt))
+    poses, speeds, actions, frames = [], [], [], []
+    t0 = time.perf_counter()
+    status, step = None, 0
+    while True:
+        ego = u.vehicle
+        poses.append(vehicle_world_pose(ego))
+        speeds.append(float(ego.speed))
+        if step % stride == 0:
+            frames.append((step, cam.render(u.road, ego)))
+        a = expert.act()
+        actions.append(a)
+        env.step(a)
+        mon.update(env)
+        step += 1
+        status = mon.status(env)
+        if status.done:
+            break
+    crashed_logged = bool(status.crashed)
+    # keep driving (not logged) so that the last frames have a full label horizon
+    crashed_after = False
+    for _ in range(horizon):
+        a = expert.act()
+        env.step(a)
+        poses.append(vehicle_world_pose(u.vehicle))
+        crashed_after |= bool(u.vehicle.crashed)
+    env.close()
+    summary = {"index": index, "seed": seed, "command": command, "scenario": sc.name,
+               "scenario_class": sc.scenario_class, "steps": step, "success": bool(status.success),
+               "timeout": bool(status.timeout), "crashed": crashed_logged, "crashed_after_log": crashed_after,
+               "seconds": time.perf_counter() - t0}
+    name = f"ep_{index:06d}"
+    if crashed_logged:
+        summary["dropped"] = "expert_collision"
+        atomic_write_json(Path(out_dir) / "dropped" / f"{name}.json", summary)
+        return summary
+
+    poses_a = np.asarray(poses)
+    H, W = cam.H, cam.W
+    T = len(frames)
+    M = max([len(f.footprints) for _, f in frames] + [1])
+    arr = {
+        "image": np.stack([f.image for _, f in frames]),
+        "road_mask": np.stack([f.road_mask for _, f in frames]),
+        "obstacle_mask": np.stack([f.obstacle_mask for _, f in frames]),
+        "label_mask": np.zeros((T, H, W), bool),
+        "raw_label_mask": np.zeros((T, H, W), bool),
+        "contour": np.full((T, cfg.label.n_points, 2), np.nan, np.float32),
+        "valid": np.zeros(T, bool),
+        "reason": np.array([""] * T, dtype="<U32"),
+        "step": np.array([s for s, _ in frames], np.int64),
+        "ego_pose": poses_a[[s for s, _ in frames]],
+        "ego_speed": np.asarray(speeds)[[s for s, _ in frames]],
+        "action": np.asarray(actions)[[s for s, _ in frames]],
+        "future_pose": np.stack([poses_a[s + 1:s + 1 + horizon] for s, _ in frames]),
+        "obstacle_footprint": np.full((T, M, 4, 2), np.nan),
+        "obstacle_box": np.full((T, M, 4), np.nan),
+        "obstacle_count": np.zeros(T, np.int64),
+        "command": np.full(T, command_id(command), np.int64),
+    }
+    stats = {"obstacle_overlap": [], "offroad_overlap": [], "contour_iou": []}
+    for j, (s, f) in enumerate(frames):
+        m = len(f.footprints)
+        arr["obstacle_footprint"][j, :m] = f.footprints
+        arr["obstacle_box"][j, :m] = f.boxes
+        arr["obstacle_count"][j] = m
+        fut = relative_poses(arr["future_pose"][j], poses_a[s])
+        lab = make_label(cam.rig, fut, f.footprints, f.obstacle_mask, dt, cfg.label)
+        arr["valid"][j], arr["reason"][j] = lab.valid, lab.reason
+        arr["raw_label_mask"][j] = lab.raw_mask
+        if lab.valid:
+            arr["contour"][j] = lab.contour
+            arr["label_mask"][j] = lab.mask
+            stats["obstacle_overlap"].append(obstacle_overlap(lab.mask, f.obstacle_mask))
+            stats["offroad_overlap"].append(offroad_overlap(lab.mask, f.road_mask))
+            stats["contour_iou"].append(iou(lab.mask, lab.raw_mask))
+    meta = {**summary, "format_version": FORMAT_VERSION, "dt": dt, "frame_stride": stride,
+            "rig": cam.rig.to_dict(), "label": cfg.label.to_dict(), "camera": cam_cfg.to_dict(),
+            "traffic": cfg.traffic, "frames": T, "valid_frames": int(arr["valid"].sum())}
+    write_episode(Path(out_dir) / f"{name}.npz", arr, meta)
+    reasons: dict[str, int] = {}
+    for r in arr["reason"]:
+        reasons[str(r)] = reasons.get(str(r), 0) + 1
+    summary.update(frames=T, valid_frames=int(arr["valid"].sum()), reasons=reasons,
+                   **{f"sum_{k}": float(np.sum(v)) for k, v in stats.items()})
+    atomic_write_json(Path(out_dir) / "summaries" / f"{name}.json", summary)
+    return summary
+
+
+def build_manifest(out_dir: Path, cfg: CollectConfig, n_episodes: int) -> dict:
+    """Rebuild the manifest from the per-episode summaries in out_dir."""
+    kept, dropped = [], []
+    for i in range(n_episodes):
+        name = f"ep_{i:06d}"
+        s = out_dir / "summaries" / f"{name}.json"
+        d = out_dir / "dropped" / f"{name}.json"
+        if s.exists() and (out_dir / f"{name}.npz").exists():
+            kept.append(json.loads(s.read_text()))
+        elif d.exists():
+            dropped.append(json.loads(d.read_text()))
+    per_cmd = {c: {"episodes": 0, "frames": 0, "valid_frames": 0, "dropped_collisions": 0} for c in cfg.commands}
+    per_sc: dict[str, dict] = {}
+    reasons: dict[str, int] = {}
+    tot = {"obstacle_overlap": 0.0, "offroad_overlap": 0.0, "contour_iou": 0.0}
+    for s in kept:
+        pc = per_cmd[s["command"]]
+        pc["episodes"] += 1
+        pc["frames"] += s["frames"]
+        pc["valid_frames"] += s["valid_frames"]
+        ps = per_sc.setdefault(s["scenario_class"], {"episodes": 0, "frames": 0, "valid_frames": 0})
+        ps["episodes"] += 1
+        ps["frames"] += s["frames"]
+        ps["valid_frames"] += s["valid_frames"]
+        for r, n in s["reasons"].items():
+            reasons[r] = reasons.get(r, 0) + n
+        for k in tot:
+            tot[k] += s[f"sum_{k}"]
+    for s in dropped:
+        per_cmd[s["command"]]["dropped_collisions"] += 1
+    frames = sum(s["frames"] for s in kept)
+    valid = sum(s["valid_frames"] for s in kept)
+    import cv2
+    import highway_env
+    return {
+        "format_version": FORMAT_VERSION,
+        "config": cfg.to_dict(),
+        "episodes_requested": n_episodes,
+        "episodes": len(kept),
+        "episodes_dropped_collision": len(dropped),
+        "seeds": [cfg.seed, cfg.seed + n_episodes - 1],
+        "frames": frames,
+        "valid_frames": valid,
+        "valid_fraction": valid / frames if frames else 0.0,
+        "per_command": per_cmd,
+        "per_scenario": per_sc,
+        "invalid_reasons": {r: n for r, n in sorted(reasons.items()) if r != "ok"},
+        "label_stats": {f"mean_{k}": (v / valid if valid else None) for k, v in tot.items()},
+        "episode_files": [f"ep_{s['index']:06d}.npz" for s in kept],
+        "versions": {"python": platform.python_version(), "numpy": np.__version__, "opencv": cv2.__version__,
+                     "highway_env": getattr(highway_env, "__version__", "unknown")},
+    }
+
+
+def collect(out_dir: str | os.PathLike, episodes: int, cfg: CollectConfig, workers: int = 1,
+            progress: bool = True) -> dict:
+    """Collect `episodes` episodes into out_dir (resuming), write and return the manifest."""
+    if episodes <= 0:
+        raise ValueError(f"--episodes must be a positive number, got {episodes}")
+    if workers <= 0:
+        raise ValueError(f"--workers must be >= 1, got {workers}")
+    for c in cfg.commands:
+        command_id(c)
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"output path {out} exists and is not a folder")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / ".write_probe"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as e:
+        raise ValueError(f"cannot write to output folder {out}: {e}") from e
+    cfg_file = out / "collect_config.json"
+    if cfg_file.exists():
+        old = json.loads(cfg_file.read_text())
+        if old != json.loads(json.dumps(cfg.to_dict())):
+            raise ValueError(f"{out} was collected with another configuration (seed, commands, traffic, ...); "
+                             f"see {cfg_file}; use another --out or the same options to resume")
+    else:
+        atomic_write_json(cfg_file, cfg.to_dict())
+    todo = [i for i in range(episodes)
+            if not (out / f"ep_{i:06d}.npz").exists() or not (out / "summaries" / f"ep_{i:06d}.json").exists()]
+    todo = [i for i in todo if not (out / "dropped" / f"ep_{i:06d}.json").exists()]
+    bar = tqdm(total=episodes, initial=episodes - len(todo), desc="collect", unit="ep", disable=not progress,
+               file=sys.stderr)
+    if workers == 1:
+        for i in todo:
+            run_episode(i, cfg, str(out))
+            bar.update(1)
+    else:
+        with ProcessPoolExecutor(max_workers=workers) as ex:
+            futs = [ex.submit(run_episode, i, cfg, str(out)) for i in todo]
+            for f in as_completed(futs):
+                f.result()
+                bar.update(1)
+    bar.close()
+    manifest = build_manifest(out, cfg, episodes)
+    atomic_write_json(out / MANIFEST, manifest)
+    return manifest
+
+
+def parse_commands(values: list[str] | None) -> tuple[str, ...]:
+    if not values or values == ["all"]:
+        return COMMANDS
+    out = []
+    for v in values:
+        for c in v.split(","):
+            if c:
+                out.append(command_name(c))
+    return tuple(out)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m closed_loop.collect", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", required=True, help="dataset folder (created; reruns resume)")
+    ap.add_argument("--episodes", type=int, required=True)
+    ap.add_argument("--seed", type=int, default=0, help="seed of episode 0; episode i uses seed + i")
+    ap.add_argument("--workers", type=int, default=1)
+    ap.add_argument("--commands", nargs="*", default=None, help=f"subset of {', '.join(COMMANDS)} (default all)")
+    ap.add_argument("--traffic", type=float, default=1.0, help="scale of the other vehicles' density")
+    ap.add_argument("--randomize-appearance", action="store_true", help="appearance randomisation (training data)")
+    ap.add_argument("--quiet", action="store_true")
+    args = ap.parse_args(argv)
+    try:
+        cfg = CollectConfig(seed=args.seed, commands=parse_commands(args.commands), traffic=args.traffic,
+                            randomize_appearance=args.randomize_appearance)
+        m = collect(args.out, args.episodes, cfg, workers=args.workers, progress=not args.quiet)
+    except ValueError as e:
+        print(f"collect: error: {e}", file=sys.stderr)
+        return 2
+    summary = {k: m[k] for k in ("episodes", "episodes_dropped_collision", "frames", "valid_fraction", "label_stats")}
+    summary["frames_per_command"] = {c: v["frames"] for c, v in m["per_command"].items()}
+    print(json.dumps(summary, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
