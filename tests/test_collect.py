@@ -1,0 +1,72 @@
+import json
+
+import numpy as np
+import pytest
+
+from closed_loop.collect import CollectConfig, collect, main
+from perception.contour import canonical_contour, contour_to_mask
+from perception.data import CorridorDataset
+from perception.metrics import iou
+
+
+@pytest.fixture(scope="module")
+def small_dataset(tmp_path_factory):
+    out = tmp_path_factory.mktemp("ds")
+    cfg = CollectConfig(seed=100, commands=("change_lane_right", "turn_right"))
+    m = collect(out, 2, cfg, workers=1, progress=False)
+    return out, cfg, m
+
+
+def test_manifest_and_files(small_dataset):
+    out, cfg, m = small_dataset
+    assert m["episodes"] + m["episodes_dropped_collision"] == 2
+    files = sorted(out.glob("ep_*.npz"))
+    assert len(files) == m["episodes"]
+    assert not list(out.rglob("*.tmp"))  # atomic writes leave no temporary file
+    assert m["frames"] == sum(v["frames"] for v in m["per_command"].values())
+    assert json.loads((out / "manifest.json").read_text())["frames"] == m["frames"]
+    assert m["config"]["seed"] == 100 and "highway_env" in m["versions"]
+
+
+def test_dataset_items(small_dataset):
+    out, cfg, m = small_dataset
+    ds = CorridorDataset(out)
+    assert len(ds) == m["frames"]
+    d = ds[0]
+    H, W = 96, 384
+    assert d["image"].shape == (H, W, 3) and d["image"].dtype == np.uint8
+    assert d["contour"].shape == (50, 2) and d["contour"].dtype == np.float32
+    for k in ("mask", "road_mask", "obstacle_mask"):
+        assert d[k].shape == (H, W) and d[k].dtype == bool
+    assert isinstance(d["command"], int) and isinstance(d["scenario"], str) and isinstance(d["valid"], bool)
+    valid = [ds[i] for i in range(len(ds)) if ds[i]["valid"]]
+    assert len(valid) >= 0.9 * len(ds)
+    for v in valid[::5]:
+        # the stored contour is the canonical contour of the stored label mask's rasterisation
+        assert iou(contour_to_mask(v["contour"], H, W), v["mask"]) == 1.0
+        assert (v["mask"] & v["obstacle_mask"]).sum() <= 0.005 * v["mask"].sum()
+        assert np.abs(v["contour"]).max() <= 1.0
+    with pytest.raises(IndexError):
+        ds[len(ds)]
+
+
+def test_rerun_resumes(small_dataset, capsys):
+    out, cfg, m = small_dataset
+    before = {p.name: p.stat().st_mtime_ns for p in out.glob("ep_*.npz")}
+    m2 = collect(out, 2, cfg, workers=1, progress=False)
+    assert m2["frames"] == m["frames"]
+    assert {p.name: p.stat().st_mtime_ns for p in out.glob("ep_*.npz")} == before
+    # another configuration on the same folder is refused, not mixed in
+    with pytest.raises(ValueError, match="another configuration"):
+        collect(out, 2, CollectConfig(seed=5, commands=cfg.commands), progress=False)
+
+
+def test_bad_input_is_refused(tmp_path, capsys):
+    assert main(["--out", str(tmp_path / "a"), "--episodes", "0"]) == 2
+    assert "--episodes must be a positive number" in capsys.readouterr().err
+    assert main(["--out", str(tmp_path / "b"), "--episodes", "1", "--commands", "fly"]) == 2
+    assert "unknown command 'fly'" in capsys.readouterr().err
+    f = tmp_path / "file"
+    f.write_text("x")
+    assert main(["--out", str(f), "--episodes", "1"]) == 2
+    assert "is not a folder" in capsys.readouterr().err
