@@ -1,0 +1,240 @@
+"""ContourDiff: a denoiser over N contour points conditioned on the image (paper §III-B/C).
+
+- An image encoder trained from scratch (residual CNN) gives a feature map at stride 8 and a
+  coarser map at stride 16 whose cells become global image tokens.
+- Each contour point samples the stride-8 features bilinearly at its position
+  (F.grid_sample, align_corners=False: DESIGN.md's normalized convention), adds a Fourier
+  embedding of its position and a learned index embedding.
+- A sinusoidal timestep token and an optional command token (the paper's class token; index 6 =
+  "no command", used for command dropout) join the point tokens in a stack of transformer blocks
+  (self-attention over points + tokens, cross-attention to the global image tokens, MLP).
+- A head predicts the noise (or x0) per point.
+`encode(image)` runs once per image; its output (features, cross-attention keys/values) is shared
+by every sample and every denoising step (`denoise`).
+
+Contour coordinates inside the model are normalized by the dataset's per-axis mean/std
+(`ContourNormalizer`, saved with the model).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from perception.commands import COMMANDS
+
+NULL_COMMAND = len(COMMANDS)  # index of the "no command" token
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    n_points: int = 50
+    d_model: int = 128
+    n_heads: int = 4
+    n_layers: int = 6
+    mlp_ratio: float = 2.0
+    enc_channels: tuple[int, ...] = (32, 64, 96, 128)  # strides 2, 4, 8, 16
+    fourier_freqs: int = 10
+    image_mean: tuple[float, float, float] = (0.45, 0.45, 0.45)
+    image_std: tuple[float, float, float] = (0.25, 0.25, 0.25)
+    use_global_tokens: bool = True
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "ModelConfig":
+        d = dict(d)
+        for k in ("enc_channels", "image_mean", "image_std"):
+            if k in d:
+                d[k] = tuple(d[k])
+        return cls(**d)
+
+
+class ContourNormalizer(nn.Module):
+    """Per-axis affine normalization of contours (normalized image coords <-> model space)."""
+
+    def __init__(self, mean=(0.0, 0.3), std=(0.3, 0.3)):
+        super().__init__()
+        self.register_buffer("mean", torch.tensor(mean, dtype=torch.float32))
+        self.register_buffer("std", torch.tensor(std, dtype=torch.float32))
+
+    @torch.no_grad()
+    def fit(self, contours: torch.Tensor) -> "ContourNormalizer":
+        """contours: (B, N, 2) valid label contours."""
+        self.mean.copy_(contours.reshape(-1, 2).mean(0))
+        self.std.copy_(contours.reshape(-1, 2).std(0).clamp(min=1e-3))
+        return self
+
+    def normalize(self, c: torch.Tensor) -> torch.Tensor:
+        return (c - self.mean) / self.std
+
+    def unnormalize(self, x: torch.Tensor) -> torch.Tensor:
+        return x * self.std + self.mean
+
+
+def _conv_bn(cin, cout, stride=1):
+    return nn.Sequential(nn.Conv2d(cin, cout, 3, stride, 1, bias=False), nn.BatchNorm2d(cout), nn.ReLU(inplace=True))
+
+
+class _ResBlock(nn.Module):
+    def __init__(self, c):
+        super().__init__()
+        self.c1 = nn.Conv2d(c, c, 3, 1, 1, bias=False)
+        self.b1 = nn.BatchNorm2d(c)
+        self.c2 = nn.Conv2d(c, c, 3, 1, 1, bias=False)
+        self.b2 = nn.BatchNorm2d(c)
+
+    def forward(self, x):
+        return F.relu(x + self.b2(self.c2(F.relu(self.b1(self.c1(x)), inplace=True))), inplace=True)
+
+
+class ImageEncoder(nn.Module):
+    """(B, 3, H, W) float in [0, 1] -> stride-8 map (B, C8, H/8, W/8) and stride-16 map (B, C16, H/16, W/16)."""
+
+    def __init__(self, channels=(32, 64, 96, 128)):
+        super().__init__()
+        c1, c2, c3, c4 = channels
+        self.s2 = nn.Sequential(_conv_bn(3, c1, 2), _conv_bn(c1, c1))
+        self.s4 = nn.Sequential(_conv_bn(c1, c2, 2), _ResBlock(c2))
+        self.s8 = nn.Sequential(_conv_bn(c2, c3, 2), _ResBlock(c3), _ResBlock(c3))
+        self.s16 = nn.Sequential(_conv_bn(c3, c4, 2), _ResBlock(c4))
+        self.out_channels = (c3, c4)
+
+    def forward(self, x):
+        f8 = self.s8(self.s4(self.s2(x)))
+        return f8, self.s16(f8)
+
+
+def sinusoidal(t: torch.Tensor, dim: int, max_period: float = 1000.0) -> torch.Tensor:
+    half = dim // 2
+    freqs = torch.exp(-math.log(max_period) * torch.arange(half, dtype=torch.float32, device=t.device) / half)
+    a = t.float()[:, None] * freqs[None] * (1000.0 / 50.0)
+    return torch.cat([torch.sin(a), torch.cos(a)], -1)
+
+
+class FourierEmbedding(nn.Module):
+    def __init__(self, n_freqs: int, d_out: int):
+        super().__init__()
+        self.register_buffer("freqs", (2.0 ** torch.arange(n_freqs, dtype=torch.float32)) * math.pi / 2)
+        self.proj = nn.Linear(4 * n_freqs + 2, d_out)
+
+    def forward(self, p):  # p: (..., 2) in image-normalized coords
+        a = p[..., None] * self.freqs  # (..., 2, F)
+        feats = torch.cat([p, torch.sin(a).flatten(-2), torch.cos(a).flatten(-2)], -1)
+        return self.proj(feats)
+
+
+class Block(nn.Module):
+    """Pre-norm transformer block: self-attention, cross-attention to image tokens, MLP."""
+
+    def __init__(self, d, heads, mlp_ratio, cross: bool):
+        super().__init__()
+        self.h = heads
+        self.n1 = nn.LayerNorm(d)
+        self.qkv = nn.Linear(d, 3 * d)
+        self.o1 = nn.Linear(d, d)
+        self.cross = cross
+        if cross:
+            self.n2 = nn.LayerNorm(d)
+            self.q2 = nn.Linear(d, d)
+            self.kv2 = nn.Linear(d, 2 * d)  # applied once per image in `precompute`
+            self.o2 = nn.Linear(d, d)
+        self.n3 = nn.LayerNorm(d)
+        self.mlp = nn.Sequential(nn.Linear(d, int(d * mlp_ratio)), nn.GELU(), nn.Linear(int(d * mlp_ratio), d))
+
+    def _heads(self, x):
+        B, L, D = x.shape
+        return x.view(B, L, self.h, D // self.h).transpose(1, 2)
+
+    def precompute(self, img_tokens):
+        k, v = self.kv2(img_tokens).chunk(2, -1)
+        return self._heads(k), self._heads(v)
+
+    def forward(self, x, kv=None):
+        B, L, D = x.shape
+        q, k, v = self.qkv(self.n1(x)).chunk(3, -1)
+        a = F.scaled_dot_product_attention(self._heads(q), self._heads(k), self._heads(v))
+        x = x + self.o1(a.transpose(1, 2).reshape(B, L, D))
+        if self.cross and kv is not None:
+            q2 = self._heads(self.q2(self.n2(x)))
+            a = F.scaled_dot_product_attention(q2, kv[0], kv[1])
+            x = x + self.o2(a.transpose(1, 2).reshape(B, L, D))
+        return x + self.mlp(self.n3(x))
+
+
+@dataclass
+class ImageContext:
+    """What `encode` computes once per image: shared by all samples and steps."""
+
+    f8: torch.Tensor  # (B, C8, h, w)
+    kv: list  # per block: (k, v) each (B, heads, L_img, d_head), or None
+
+
+class ContourDiff(nn.Module):
+    def __init__(self, config: ModelConfig = ModelConfig()):
+        super().__init__()
+        self.config = c = config
+        self.encoder = ImageEncoder(c.enc_channels)
+        c8, c16 = self.encoder.out_channels
+        d = c.d_model
+        self.point_feat = nn.Linear(c8, d)
+        self.pos = FourierEmbedding(c.fourier_freqs, d)
+        self.index = nn.Parameter(torch.randn(c.n_points, d) * 0.02)
+        self.time_mlp = nn.Sequential(nn.Linear(d, d), nn.SiLU(), nn.Linear(d, d))
+        self.cmd = nn.Embedding(len(COMMANDS) + 1, d)
+        if c.use_global_tokens:
+            self.img_proj = nn.Linear(c16, d)
+            self.img_pos = FourierEmbedding(4, d)
+        self.blocks = nn.ModuleList(Block(d, c.n_heads, c.mlp_ratio, c.use_global_tokens) for _ in range(c.n_layers))
+        self.norm = nn.LayerNorm(d)
+        self.head = nn.Linear(d, 2)
+        nn.init.zeros_(self.head.weight)
+        nn.init.zeros_(self.head.bias)
+        self.normalizer = ContourNormalizer()
+        self.register_buffer("img_mean", torch.tensor(c.image_mean).view(1, 3, 1, 1))
+        self.register_buffer("img_std", torch.tensor(c.image_std).view(1, 3, 1, 1))
+
+    def encode(self, images: torch.Tensor) -> ImageContext:
+        """images: (B, H, W, 3) uint8 or (B, 3, H, W) float in [0, 1] -> ImageContext."""
+        if images.dtype == torch.uint8:
+            images = images.permute(0, 3, 1, 2).float() / 255.0
+        x = (images - self.img_mean) / self.img_std
+        f8, f16 = self.encoder(x)
+        kv = [None] * len(self.blocks)
+        if self.config.use_global_tokens:
+            B, C, h, w = f16.shape
+            ys = (torch.arange(h, device=f16.device, dtype=torch.float32) + 0.5) / h * 2 - 1
+            xs = (torch.arange(w, device=f16.device, dtype=torch.float32) + 0.5) / w * 2 - 1
+            grid = torch.stack(torch.meshgrid(xs, ys, indexing="xy"), -1).reshape(1, h * w, 2)
+            tok = self.img_proj(f16.flatten(2).transpose(1, 2)) + self.img_pos(grid)
+            kv = [b.precompute(tok) for b in self.blocks]
+        return ImageContext(f8, kv)
+
+    @staticmethod
+    def select(ctx: ImageContext, index: torch.Tensor) -> ImageContext:
+        """Context rows for samples: index (S,) of the image each sample belongs to."""
+        kv = [None if p is None else (p[0][index], p[1][index]) for p in ctx.kv]
+        return ImageContext(ctx.f8[index], kv)
+
+    def denoise(self, x: torch.Tensor, t: torch.Tensor, ctx: ImageContext, command: torch.Tensor | None = None):
+        """x: (S, N, 2) noisy contours in model (normalized) space; t: (S,) timestep indices;
+        ctx: per-sample context (see `select`); command: (S,) ids 0..5 or NULL_COMMAND (None: all null)
+        -> (S, N, 2) the model output (noise or x0 per the scheduler's prediction type)."""
+        S, N, _ = x.shape
+        pts = self.normalizer.unnormalize(x)  # image-normalized coords
+        grid = pts.clamp(-1.5, 1.5).unsqueeze(1)  # (S, 1, N, 2)
+        feat = F.grid_sample(ctx.f8, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+        feat = feat[:, :, 0].transpose(1, 2)  # (S, N, C8)
+        temb = self.time_mlp(sinusoidal(t, self.config.d_model))
+        h = self.point_feat(feat) + self.pos(pts) + self.index[None] + temb[:, None]
+        if command is None:
+            command = torch.full((S,), NULL_COMMAND, dtype=torch.long, device=x.device)
+        toks = torch.stack([temb, self.cmd(command)], 1)
+        z = torch.cat([toks, h], 1)
+        for b, kv in zip(self.blocks, ctx.kv):
+            z = b(z, kv)
+        return self.head(self.norm(z[:, 2:]))

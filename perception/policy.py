@@ -1,0 +1,195 @@
+"""ContourDiff inference: one entry point, `ContourDiffPolicy.predict`.
+
+    policy = ContourDiffPolicy.from_checkpoint()          # the shipped checkpoint
+    contours = policy.predict(images, command="turn_left", k=6)   # (B, K, 50, 2) normalized
+
+Sampling variants (paper §III-C, §IV):
+- sampler "ddpm" (the paper's, all T steps) or "ddim" (deterministic, few steps; the default);
+- command conditioning: `command` per image (name/id) or None (unconditioned; the null token);
+- obstacle guidance: `obstacle_masks` (B, H, W) bool; after each step the points that lie inside an
+  obstacle are pushed out along the gradient of the obstacle's distance field, scaled by the
+  schedule (sqrt(1 - alpha_bar) of the step reached, plus a full push at the end);
+- noise templates: `templates=True` starts from the command's template contour (the mean of
+  training label contours) forward-noised to t0 with fresh noise per sample, then denoises from t0.
+Image features are computed once per image and shared by all samples and steps.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from perception.camera import CameraRig
+from perception.checkpoint import load_checkpoint
+from perception.commands import COMMANDS, command_id
+from perception.diffusion import DDIMScheduler, DDPMScheduler, SchedulerConfig
+from perception.model import NULL_COMMAND, ContourDiff, ModelConfig
+
+DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "checkpoints" / "contourdiff"
+
+
+@dataclass(frozen=True)
+class SamplingConfig:
+    sampler: str = "ddim"
+    steps: int = 5  # DDIM steps
+    k: int = 6
+    template_t0: int = 10  # templates: start at t = t0 of T (1-based, the paper's 10 of 50)
+    guidance_scale: float = 1.0
+    guidance_margin_px: float = 1.0
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def obstacle_fields(mask: np.ndarray) -> np.ndarray:
+    """(H, W) bool obstacle mask -> (3, H, W) float32: inside-distance d (px, 0 outside) and its
+    gradient (du, dv), pointing deeper into the obstacle."""
+    m = mask.astype(np.uint8)
+    if not m.any():
+        return np.zeros((3,) + m.shape, np.float32)
+    d = cv2.distanceTransform(m, cv2.DIST_L2, 3).astype(np.float32)
+    gv, gu = np.gradient(cv2.GaussianBlur(d, (3, 3), 0))
+    return np.stack([d, gu, gv]).astype(np.float32)
+
+
+class ContourDiffPolicy:
+    def __init__(self, model: ContourDiff, scheduler_config: SchedulerConfig, rig: CameraRig | None = None,
+                 templates: torch.Tensor | None = None, sampling: SamplingConfig = SamplingConfig(),
+                 meta: dict | None = None):
+        self.model = model.eval()
+        self.scheduler_config = scheduler_config
+        self.ddpm = DDPMScheduler(scheduler_config)
+        self.ddim = DDIMScheduler(scheduler_config)
+        self.rig = rig
+        self.templates = templates  # (6, N, 2) image-normalized, or None
+        self.sampling = sampling
+        self.meta = meta or {}
+
+    # ------------------------------------------------------------------ loading
+    @classmethod
+    def from_checkpoint(cls, folder: str | Path | None = None, sampling: SamplingConfig | None = None
+                        ) -> "ContourDiffPolicy":
+        folder = Path(folder) if folder is not None else DEFAULT_CHECKPOINT
+        weights, config, extra = load_checkpoint(folder)
+        if config.get("method", "contourdiff") != "contourdiff":
+            raise ValueError(f"{folder} holds a {config.get('method')!r} model, not contourdiff")
+        model = ContourDiff(ModelConfig.from_dict(config["model"]))
+        model.load_state_dict(weights)
+        rig = CameraRig.from_dict(config["rig"]) if "rig" in config else None
+        samp = sampling or SamplingConfig(**config.get("sampling", {}))
+        return cls(model, SchedulerConfig(**config["scheduler"]), rig, extra.get("templates"), samp, config)
+
+    @property
+    def image_hw(self) -> tuple[int, int] | None:
+        return None if self.rig is None else (self.rig.height, self.rig.width)
+
+    # ------------------------------------------------------------------ sampling
+    def _images(self, images) -> torch.Tensor:
+        x = torch.as_tensor(np.asarray(images)) if not torch.is_tensor(images) else images
+        if x.ndim == 3:
+            x = x[None]
+        if x.ndim != 4 or x.shape[-1] != 3:
+            raise ValueError(f"images must be (B, H, W, 3) or (H, W, 3), got {tuple(x.shape)}")
+        if x.dtype != torch.uint8:
+            raise ValueError(f"images must be uint8 RGB, got dtype {x.dtype}")
+        if self.image_hw is not None and tuple(x.shape[1:3]) != self.image_hw:
+            raise ValueError(f"images are {tuple(x.shape[1:3])}, the model's rig is {self.image_hw}")
+        return x
+
+    def _commands(self, command, B: int) -> torch.Tensor:
+        if command is None:
+            return torch.full((B,), NULL_COMMAND, dtype=torch.long)
+        if isinstance(command, (str, int, np.integer)):
+            return torch.full((B,), command_id(command), dtype=torch.long)
+        cmds = [NULL_COMMAND if c is None else command_id(c) for c in command]
+        if len(cmds) != B:
+            raise ValueError(f"got {len(cmds)} commands for {B} images")
+        return torch.tensor(cmds, dtype=torch.long)
+
+    @torch.inference_mode()
+    def predict(self, images, command=None, k: int | None = None, sampler: str | None = None,
+                steps: int | None = None, obstacle_masks=None, templates: bool = False, seed: int = 0,
+                return_trajectory: bool = False):
+        """images: (B, H, W, 3) uint8 RGB (or one (H, W, 3)) -> contours (B, K, N, 2) float32 numpy,
+        image-normalized coordinates. See the module docstring for the options."""
+        s = self.sampling
+        k = k or s.k
+        sampler = sampler or s.sampler
+        if sampler not in ("ddpm", "ddim"):
+            raise ValueError(f"unknown sampler {sampler!r}; expected 'ddpm' or 'ddim'")
+        x_img = self._images(images)
+        B = x_img.shape[0]
+        cmd = self._commands(command, B).repeat_interleave(k)
+        g = torch.Generator().manual_seed(int(seed))
+        m = self.model
+        ctx = m.select(m.encode(x_img), torch.arange(B).repeat_interleave(k))
+        N = m.config.n_points
+        sch = self.ddpm if sampler == "ddpm" else self.ddim
+        T = sch.num_train_timesteps
+        if templates:
+            if self.templates is None:
+                raise ValueError("this checkpoint has no noise templates")
+            t0 = int(s.template_t0) - 1
+            tmpl = self.templates[cmd.clamp(max=len(COMMANDS) - 1)]
+            if command is None:
+                tmpl = self.templates[torch.arange(B * k) % len(COMMANDS)]
+            x0 = m.normalizer.normalize(tmpl.float())
+            x = sch.add_noise(x0, torch.randn(x0.shape, generator=g), torch.full((B * k,), t0))
+            ts = torch.arange(t0, -1, -1) if sampler == "ddpm" else \
+                torch.unique_consecutive(torch.linspace(t0, 0, min(s.steps if steps is None else steps, t0 + 1)).round().long())
+        else:
+            x = torch.randn((B * k, N, 2), generator=g)
+            if sampler == "ddpm":
+                ts = torch.arange(T - 1, -1, -1)
+            else:
+                sch.set_timesteps(steps or s.steps)
+                ts = sch.timesteps
+        fields = None
+        if obstacle_masks is not None:
+            om = np.asarray(obstacle_masks, dtype=bool)
+            if om.ndim == 2:
+                om = om[None]
+            if om.shape[0] != B:
+                raise ValueError(f"got {om.shape[0]} obstacle masks for {B} images")
+            fields = torch.from_numpy(np.stack([obstacle_fields(o) for o in om])).repeat_interleave(k, 0)
+        traj = [x.clone()] if return_trajectory else None
+        tl = ts.tolist()
+        for i, t in enumerate(tl):
+            out = m.denoise(x, torch.full((B * k,), t, dtype=torch.long), ctx, cmd)
+            if sampler == "ddpm":
+                x = sch.step(out, t, x, generator=g).prev_sample
+            else:
+                x = sch.step(out, t, x, prev_timestep=tl[i + 1] if i + 1 < len(tl) else -1).prev_sample
+            if fields is not None:
+                nxt = tl[i + 1] if i + 1 < len(tl) else -1
+                w = 1.0 if nxt < 0 else float((1 - sch.alphas_cumprod[nxt]).sqrt())
+                x = self._guide(x, fields, w * s.guidance_scale if nxt >= 0 else s.guidance_scale)
+            if traj is not None:
+                traj.append(x.clone())
+        c = m.normalizer.unnormalize(x).reshape(B, k, N, 2).float().numpy()
+        if return_trajectory:
+            return c, [m.normalizer.unnormalize(t).reshape(B, k, N, 2).numpy() for t in traj]
+        return c
+
+    def _guide(self, x: torch.Tensor, fields: torch.Tensor, weight: float) -> torch.Tensor:
+        """Push points inside obstacles out along -grad(d) by (d + margin) * weight (pixels)."""
+        m = self.model
+        H, W = fields.shape[-2:]
+        pts = m.normalizer.unnormalize(x)
+        f = F.grid_sample(fields, pts.unsqueeze(1).float(), mode="bilinear", padding_mode="zeros",
+                          align_corners=False)[:, :, 0].transpose(1, 2)  # (S, N, 3)
+        d, gu, gv = f[..., 0], f[..., 1], f[..., 2]
+        inside = d > 0.25
+        if not bool(inside.any()):
+            return x
+        gn = torch.sqrt(gu ** 2 + gv ** 2).clamp(min=1e-6)
+        step = (d + self.sampling.guidance_margin_px) * weight * inside
+        du = -gu / gn * step * (2.0 / W)  # pixels -> image-normalized units
+        dv = -gv / gn * step * (2.0 / H)
+        pts = pts + torch.stack([du, dv], -1)
+        return m.normalizer.normalize(pts)
