@@ -26,7 +26,7 @@ def test_add_noise_closed_form():
 
 
 def test_step_posterior_mean_and_variance():
-    s = DDPMScheduler()
+    s = DDPMScheduler(SchedulerConfig(clip_sample=None))
     g = torch.Generator().manual_seed(1)
     x0, eps = torch.randn(1, 50, 2, generator=g), torch.randn(1, 50, 2, generator=g)
     t = 20
@@ -41,6 +41,14 @@ def test_step_posterior_mean_and_variance():
     assert torch.allclose(out.prev_sample, mean + math.sqrt(var) * z, atol=1e-5)
     # the last step returns the predicted x0
     assert torch.allclose(s.step(eps, 0, s.add_noise(x0, eps, 0)).prev_sample, x0, atol=1e-5)
+
+
+def test_clipping_keeps_the_prediction_consistent():
+    s = DDPMScheduler(SchedulerConfig(clip_sample=1.0))
+    x = torch.full((1, 50, 2), 5.0)
+    x0, eps = s.split(torch.zeros(1, 50, 2), 5, x)
+    assert x0.abs().max() <= 1.0
+    assert torch.allclose(s.add_noise(x0, eps, 5), x, atol=1e-5)  # (x0, eps) still explain x_t
 
 
 def test_full_chain_with_oracle_lands_on_x0():
