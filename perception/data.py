@@ -68,14 +68,16 @@ def manifest_hash(data_dir: str | os.PathLike) -> str:
     return hashlib.sha256((Path(data_dir) / MANIFEST).read_bytes()).hexdigest()
 
 
-FRAME_KEYS = ("image", "road_mask", "obstacle_mask", "label_mask", "contour", "valid", "reason", "command")
+FRAME_KEYS = ("image", "road_mask", "obstacle_mask", "label_mask", "raw_label_mask", "contour", "valid", "reason",
+              "command")
 
 
 class CorridorDataset:
     """A torch-style Dataset over the frames of a driving-log folder, read lazily.
 
     Each item is a dict: image (H, W, 3) uint8, contour (50, 2) float32 normalized (NaN if invalid),
-    mask (the label, H x W bool), road_mask, obstacle_mask (H, W bool), command (int),
+    mask (the label: the rasterised contour, H x W bool), raw_mask (the projected, cut footprints the
+    contour was taken from), road_mask, obstacle_mask (H, W bool), command (int),
     scenario (str: the scenario class), valid (bool), reason (str), episode (int), frame (int).
     Episodes are decoded on first use and kept in a small LRU cache (`cache_episodes`);
     `episodes` selects a split by episode index (never by frame).
@@ -125,6 +127,7 @@ class CorridorDataset:
             "image": ep["image"][t],
             "contour": ep["contour"][t].astype(np.float32),
             "mask": ep["label_mask"][t],
+            "raw_mask": ep["raw_label_mask"][t],
             "road_mask": ep["road_mask"][t],
             "obstacle_mask": ep["obstacle_mask"][t],
             "command": int(ep["command"][t]),
