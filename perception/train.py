@@ -14,7 +14,6 @@ import argparse
 import csv
 import json
 import math
-import os
 import sys
 import time
 from dataclasses import asdict, dataclass, field
@@ -69,7 +68,8 @@ def load_split(data_dir: str, cfg: TrainConfig):
         val_eps = {n_ep - 1}
     if n_ep < 2:
         val_eps = set()
-    out = {"train": {k: [] for k in ("image", "contour", "command")},
+    keys = ("image", "contour", "command") + (("mask",) if cfg.method != "contourdiff" else ())
+    out = {"train": {k: [] for k in keys},
            "val": {k: [] for k in ("image", "contour", "command", "mask", "road_mask", "obstacle_mask", "scenario")}}
     for i in tqdm(range(len(ds)), desc="load", unit="fr", file=sys.stderr, mininterval=2):
         d = ds[i]
@@ -84,6 +84,8 @@ def load_split(data_dir: str, cfg: TrainConfig):
         r = {"image": torch.from_numpy(np.stack(arrs["image"])),
              "contour": torch.from_numpy(np.stack(arrs["contour"])).float(),
              "command": torch.tensor(arrs["command"], dtype=torch.long)}
+        if part == "train" and "mask" in arrs:
+            r["mask"] = np.stack(arrs["mask"])
         if part == "val":
             for k in ("mask", "road_mask", "obstacle_mask"):
                 r[k] = np.stack(arrs[k])
@@ -132,37 +134,90 @@ def jitter(images_u8: torch.Tensor, g: torch.Generator, amount: float) -> torch.
     return x
 
 
-def validate(model: ContourDiff, sched_cfg: SchedulerConfig, val: dict, cfg: TrainConfig, rig_dict: dict,
-             templates: torch.Tensor) -> dict:
-    from perception.camera import CameraRig
-    from perception.metrics import contours_to_masks, image_metrics
-    from perception.policy import ContourDiffPolicy
+class _Method:
+    """What differs between methods: the network, its loss on a batch and its mask predictor."""
 
-    policy = ContourDiffPolicy(model, sched_cfg, CameraRig.from_dict(rig_dict), templates)
+    def __init__(self, cfg: TrainConfig, train_set: dict):
+        self.cfg = cfg
+        if cfg.method == "contourdiff":
+            self.model = ContourDiff(cfg.model)
+            self.model.normalizer.fit(train_set["contour"])
+            self.templates = command_templates(train_set["contour"], train_set["command"])
+            self.sched = DDPMScheduler(cfg.scheduler)
+        else:
+            from perception.baselines import BaselineConfig, MaskDiffusionNet, SegmentationNet
+            bc = BaselineConfig()
+            self.model = SegmentationNet(bc) if cfg.method == "segmentation" else MaskDiffusionNet(bc, cfg.scheduler)
+            self.templates = None
+
+    def new_model(self) -> torch.nn.Module:
+        if self.cfg.method == "contourdiff":
+            return ContourDiff(self.cfg.model)
+        from perception.baselines import BaselineConfig, MaskDiffusionNet, SegmentationNet
+        bc = BaselineConfig()
+        return SegmentationNet(bc) if self.cfg.method == "segmentation" else MaskDiffusionNet(bc, self.cfg.scheduler)
+
+    def model_config(self) -> dict:
+        if self.cfg.method == "contourdiff":
+            return self.cfg.model.to_dict()
+        return self.model.config.to_dict()
+
+    def loss(self, train_set: dict, idx: torch.Tensor, g: torch.Generator) -> torch.Tensor:
+        cfg, model = self.cfg, self.model
+        imgs = jitter(train_set["image"][idx], g, cfg.photometric_jitter)
+        if cfg.method == "segmentation":
+            return model.loss(imgs, train_set["lowres"][idx])
+        if cfg.method == "mask_diffusion":
+            return model.loss(imgs, train_set["lowres"][idx], cfg.samples_per_image, g)
+        spi = cfg.samples_per_image
+        x0 = model.normalizer.normalize(train_set["contour"][idx]).repeat_interleave(spi, 0)
+        cmd = train_set["command"][idx].repeat_interleave(spi, 0)
+        drop = torch.rand(cmd.shape, generator=g) < cfg.command_dropout
+        cmd = torch.where(drop, torch.full_like(cmd, NULL_COMMAND), cmd)
+        t = torch.randint(0, self.sched.num_train_timesteps, (x0.shape[0],), generator=g)  # the whole range
+        noise = torch.randn(x0.shape, generator=g)
+        xt = self.sched.add_noise(x0, noise, t)
+        ctx = model.select(model.encode(imgs), torch.arange(len(idx)).repeat_interleave(spi))
+        return torch.nn.functional.mse_loss(model.denoise(xt, t, ctx, cmd), self.sched.target(x0, noise))
+
+    def predict_masks(self, model: torch.nn.Module, images: torch.Tensor, commands, k: int, seed: int,
+                      rig_dict: dict) -> np.ndarray:
+        """(B, K, H, W) bool predicted masks, rasterised like the labels."""
+        H, W = images.shape[1:3]
+        if self.cfg.method == "contourdiff":
+            from perception.camera import CameraRig
+            from perception.metrics import contours_to_masks
+            from perception.policy import ContourDiffPolicy
+            pol = ContourDiffPolicy(model, self.cfg.scheduler, CameraRig.from_dict(rig_dict), self.templates)
+            cs = pol.predict(images, command=commands, k=k, seed=seed)
+            return np.stack([contours_to_masks(c, H, W) for c in cs])
+        from perception.baselines import masks_via_contour
+        return masks_via_contour(model.predict_masks(images, k=k, seed=seed))
+
+
+def validate(method: _Method, model: torch.nn.Module, val: dict, rig_dict: dict) -> dict:
+    from perception.metrics import image_metrics
+
+    cfg = method.cfg
+    model.eval()
     n = min(cfg.val_images, len(val["image"]))
     idx = np.linspace(0, len(val["image"]) - 1, n).round().astype(int)
-    H, W = val["image"].shape[1:3]
     rows = []
     for j in range(0, n, 16):
         b = idx[j:j + 16]
-        cs = policy.predict(val["image"][b], command=None, k=2, seed=j)
-        cc = policy.predict(val["image"][b], command=val["command"][b].tolist(), k=2, seed=j)
+        masks = method.predict_masks(model, val["image"][b], None, 2, j, rig_dict)
         for i, bi in enumerate(b):
-            r = image_metrics(contours_to_masks(cs[i], H, W), val["mask"][bi], val["obstacle_mask"][bi],
-                              val["road_mask"][bi])
-            rc = image_metrics(contours_to_masks(cc[i], H, W), val["mask"][bi], val["obstacle_mask"][bi],
-                               val["road_mask"][bi])
-            rows.append((r["iou"], r["obstacle_overlap"], r["offroad_overlap"], rc["iou"]))
+            r = image_metrics(masks[i], val["mask"][bi], val["obstacle_mask"][bi], val["road_mask"][bi])
+            rows.append((r["iou"], r["obstacle_overlap"], r["offroad_overlap"]))
     a = np.array(rows)
     model.train()
     return {"val_iou": float(a[:, 0].mean()), "val_obstacle_overlap": float(a[:, 1].mean()),
-            "val_offroad_overlap": float(a[:, 2].mean()), "val_iou_cmd": float(a[:, 3].mean())}
+            "val_offroad_overlap": float(a[:, 2].mean())}
 
 
 def train(data_dir: str, run_dir: str, cfg: TrainConfig, progress: bool = True) -> Path:
-    if cfg.method != "contourdiff":
-        from perception.baselines import train_baseline
-        return train_baseline(data_dir, run_dir, cfg, progress)
+    if cfg.method not in METHODS:
+        raise ValueError(f"unknown method {cfg.method!r}; expected one of {', '.join(METHODS)}")
     torch.set_num_threads(cfg.threads)
     run = Path(run_dir)
     run.mkdir(parents=True, exist_ok=True)
@@ -170,19 +225,20 @@ def train(data_dir: str, run_dir: str, cfg: TrainConfig, progress: bool = True) 
     train_set, val_set, split = load_split(data_dir, cfg)
     if train_set is None:
         raise ValueError(f"{data_dir} has no valid frames to train on")
-    data_meta = json.loads((Path(data_dir) / "manifest.json").read_text()) if (Path(data_dir) / "manifest.json").exists() else {}
+    if cfg.method != "contourdiff":
+        from perception.baselines import lowres_target
+        train_set["lowres"] = torch.from_numpy(lowres_target(train_set.pop("mask")))
+    has_manifest = (Path(data_dir) / "manifest.json").exists()
     first_ep = CorridorDataset(data_dir, episodes=[0]).meta[0]
     rig_dict = first_ep["rig"]
 
     torch.manual_seed(cfg.seed)
-    model = ContourDiff(cfg.model)
-    model.normalizer.fit(train_set["contour"])
-    templates = command_templates(train_set["contour"], train_set["command"])
-    sched = DDPMScheduler(cfg.scheduler)
+    method = _Method(cfg, train_set)
+    model = method.model
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     ema = EMA(model, cfg.ema)
     g = torch.Generator().manual_seed(cfg.seed)
-    step = 0
+    step, elapsed = 0, 0.0
     if state_json.exists():
         meta = json.loads(state_json.read_text())
         same = {k: v for k, v in meta["config"].items() if k != "iters"}
@@ -195,15 +251,15 @@ def train(data_dir: str, run_dir: str, cfg: TrainConfig, progress: bool = True) 
         optimizer_from_tensors(opt, t, meta["optimizer"])
         g.set_state(t["rng.generator"])
         torch.set_rng_state(t["rng.torch"])
-        step = int(meta["step"])
+        step, elapsed = int(meta["step"]), float(meta.get("elapsed_s", 0.0))
         print(f"resumed {run} at step {step}", file=sys.stderr)
 
     config_json = {
-        "method": "contourdiff", "model": cfg.model.to_dict(), "scheduler": cfg.scheduler.to_dict(),
+        "method": cfg.method, "model": method.model_config(), "scheduler": cfg.scheduler.to_dict(),
         "train": cfg.to_dict(), "rig": rig_dict, "label": first_ep.get("label"),
         "image_normalisation": {"mean": list(cfg.model.image_mean), "std": list(cfg.model.image_std),
                                 "input": "RGB uint8 / 255"},
-        "data": {"dir": str(data_dir), "manifest_sha256": manifest_hash(data_dir) if data_meta else None,
+        "data": {"dir": str(data_dir), "manifest_sha256": manifest_hash(data_dir) if has_manifest else None,
                  "frames_train": int(len(train_set["image"])),
                  "frames_val": 0 if val_set is None else int(len(val_set["image"])), **split},
     }
@@ -218,31 +274,20 @@ def train(data_dir: str, run_dir: str, cfg: TrainConfig, progress: bool = True) 
                                        "elapsed_s": elapsed})
 
     def save_ema_checkpoint(extra_cfg: dict):
-        save_checkpoint(run / "checkpoint", ema.shadow, {**config_json, **extra_cfg},
-                        extra={"templates": templates})
+        extra = {"templates": method.templates} if method.templates is not None else {}
+        save_checkpoint(run / "checkpoint", ema.shadow, {**config_json, **extra_cfg}, extra=extra)
 
     metrics_csv = run / "metrics.csv"
-    elapsed = json.loads(state_json.read_text()).get("elapsed_s", 0.0) if state_json.exists() else 0.0
     F_train = len(train_set["image"])
-    bar = tqdm(total=cfg.iters, initial=step, desc="train", unit="it", disable=not progress, file=sys.stderr)
+    bar = tqdm(total=cfg.iters, initial=step, desc=f"train {cfg.method}", unit="it", disable=not progress,
+               file=sys.stderr)
     model.train()
     t_last = time.time()
     while step < cfg.iters:
         idx = torch.randint(0, F_train, (cfg.batch,), generator=g)
-        imgs = jitter(train_set["image"][idx], g, cfg.photometric_jitter)
-        x0 = model.normalizer.normalize(train_set["contour"][idx]).repeat_interleave(cfg.samples_per_image, 0)
-        cmd = train_set["command"][idx].repeat_interleave(cfg.samples_per_image, 0)
-        drop = torch.rand(cmd.shape, generator=g) < cfg.command_dropout
-        cmd = torch.where(drop, torch.full_like(cmd, NULL_COMMAND), cmd)
-        t = torch.randint(0, sched.num_train_timesteps, (x0.shape[0],), generator=g)  # the whole range
-        noise = torch.randn(x0.shape, generator=g)
-        xt = sched.add_noise(x0, noise, t)
         for pg in opt.param_groups:
             pg["lr"] = lr_at(step, cfg)
-        ctx = model.encode(imgs)
-        ctx = model.select(ctx, torch.arange(cfg.batch).repeat_interleave(cfg.samples_per_image))
-        out = model.denoise(xt, t, ctx, cmd)
-        loss = torch.nn.functional.mse_loss(out, sched.target(x0, noise))
+        loss = method.loss(train_set, idx, g)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
@@ -256,10 +301,10 @@ def train(data_dir: str, run_dir: str, cfg: TrainConfig, progress: bool = True) 
         bar.set_postfix(loss=f"{loss.item():.4f}")
         row = None
         if val_set is not None and (step % cfg.val_interval == 0 or step == cfg.iters):
-            ema_model = ContourDiff(cfg.model)
+            ema_model = method.new_model()
             ema_model.load_state_dict(ema.shadow)
             row = {"step": step, "loss": float(loss.item()), "elapsed_s": round(elapsed, 1),
-                   **validate(ema_model, cfg.scheduler, val_set, cfg, rig_dict, templates)}
+                   **validate(method, ema_model, val_set, rig_dict)}
             new = not metrics_csv.exists()
             with open(metrics_csv, "a", newline="") as f:
                 w = csv.DictWriter(f, fieldnames=list(row))
