@@ -9,8 +9,9 @@ Sampling variants (paper §III-C, §IV):
 - obstacle guidance: `obstacle_masks` (B, H, W) bool; after each step the points that lie inside an
   obstacle are pushed out along the gradient of the obstacle's distance field, scaled by the
   schedule (sqrt(1 - alpha_bar) of the step reached, plus a full push at the end);
-- noise templates: `templates=True` starts from the command's template contour (the mean of
-  training label contours) forward-noised to t0 with fresh noise per sample, then denoises from t0.
+- noise templates: `templates=True` starts each sample from its command's template contour (the
+  mean of training label contours), `templates=[commands...]` sample j from the template of
+  commands[j % len]; forward-noised to t0 with fresh noise per sample, then denoised from t0.
 Image features are computed once per image and shared by all samples and steps.
 """
 from __future__ import annotations
@@ -113,7 +114,7 @@ class ContourDiffPolicy:
 
     @torch.inference_mode()
     def predict(self, images, command=None, k: int | None = None, sampler: str | None = None,
-                steps: int | None = None, obstacle_masks=None, templates: bool = False, seed: int = 0,
+                steps: int | None = None, obstacle_masks=None, templates=None, seed: int = 0,
                 return_trajectory: bool = False):
         """images: (B, H, W, 3) uint8 RGB (or one (H, W, 3)) -> contours (B, K, N, 2) float32 numpy,
         image-normalized coordinates. See the module docstring for the options."""
@@ -131,14 +132,20 @@ class ContourDiffPolicy:
         N = m.config.n_points
         sch = self.ddpm if sampler == "ddpm" else self.ddim
         T = sch.num_train_timesteps
-        if templates:
+        if templates is not None and templates is not False:
             if self.templates is None:
                 raise ValueError("this checkpoint has no noise templates")
             t0 = int(s.template_t0) - 1
-            tmpl = self.templates[cmd.clamp(max=len(COMMANDS) - 1)]
-            if command is None:
-                tmpl = self.templates[torch.arange(B * k) % len(COMMANDS)]
-            x0 = m.normalizer.normalize(tmpl.float())
+            if templates is True:  # each sample starts from its own command's template
+                if command is None:
+                    raise ValueError("templates=True needs a command; pass a list of template commands instead")
+                tid = cmd
+            else:  # sample j of every image starts from templates[j % len(templates)]
+                ids = [command_id(c) for c in templates]
+                if not ids:
+                    raise ValueError("templates must name at least one command")
+                tid = torch.tensor([ids[j % len(ids)] for j in range(k)] * B)
+            x0 = m.normalizer.normalize(self.templates[tid].float())
             x = sch.add_noise(x0, torch.randn(x0.shape, generator=g), torch.full((B * k,), t0))
             ts = torch.arange(t0, -1, -1) if sampler == "ddpm" else \
                 torch.unique_consecutive(torch.linspace(t0, 0, min(s.steps if steps is None else steps, t0 + 1)).round().long())
