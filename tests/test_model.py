@@ -1,0 +1,112 @@
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from perception.camera import default_rig
+from perception.checkpoint import load_checkpoint, save_checkpoint
+from perception.diffusion import SchedulerConfig
+from perception.model import ContourDiff, ModelConfig
+from perception.policy import ContourDiffPolicy, obstacle_fields
+
+SMALL = ModelConfig(d_model=32, n_heads=2, n_layers=2, enc_channels=(8, 16, 16, 16))
+
+
+def _model(seed=0, cfg=SMALL):
+    torch.manual_seed(seed)
+    m = ContourDiff(cfg).eval()
+    for p in m.head.parameters():  # the head starts at zero; give it weights so outputs differ
+        torch.nn.init.normal_(p, std=0.1)
+    return m
+
+
+def test_grid_sample_convention_hits_cell_centres():
+    """A point at a feature cell's centre (normalized coords) samples exactly that cell."""
+    m = _model()
+    img = torch.randint(0, 255, (1, 96, 384, 3), dtype=torch.uint8)
+    with torch.no_grad():
+        ctx = m.encode(img)
+    f8 = ctx.f8
+    h, w = f8.shape[-2:]
+    assert (h, w) == (12, 48)  # stride 8
+    i, j = 5, 31
+    u = (j + 0.5) / w * 2 - 1
+    v = (i + 0.5) / h * 2 - 1
+    s = torch.nn.functional.grid_sample(f8, torch.tensor([[[[u, v]]]]), align_corners=False)
+    assert torch.allclose(s[0, :, 0, 0], f8[0, :, i, j], atol=1e-6)
+
+
+def test_context_shared_by_samples_and_commands_matter():
+    m = _model()
+    imgs = torch.randint(0, 255, (2, 96, 384, 3), dtype=torch.uint8)
+    with torch.no_grad():
+        ctx = m.encode(imgs)
+        c6 = m.select(ctx, torch.tensor([0, 0, 0, 1, 1, 1]))
+        x = torch.randn(6, 50, 2)
+        t = torch.full((6,), 10)
+        out = m.denoise(x, t, c6, torch.tensor([0, 1, 6, 0, 1, 6]))
+        # a sample's output depends on its own image only: same as encoding that image alone
+        alone = m.denoise(x[3:4], t[3:4], m.encode(imgs[1:2]), torch.tensor([0]))
+    assert out.shape == (6, 50, 2)
+    assert torch.allclose(out[3], alone[0], atol=1e-5)
+    assert not torch.allclose(out[0], out[1])  # the command token changes the output
+
+
+def _policy(seed=0):
+    m = _model(seed)
+    return ContourDiffPolicy(m, SchedulerConfig(), default_rig(), templates=torch.zeros(6, 50, 2))
+
+
+def test_predict_shapes_seeds_and_errors():
+    pol = _policy()
+    img = np.random.default_rng(0).integers(0, 255, (96, 384, 3), dtype=np.uint8)
+    a = pol.predict(img, "turn_left", k=3, seed=1)
+    b = pol.predict(img, "turn_left", k=3, seed=1)
+    c = pol.predict(img, "turn_left", k=3, seed=2)
+    assert a.shape == (1, 3, 50, 2) and a.dtype == np.float32
+    assert np.array_equal(a, b) and not np.array_equal(a, c)
+    assert pol.predict(img, None, k=2, sampler="ddpm").shape == (1, 2, 50, 2)
+    with pytest.raises(ValueError, match="uint8"):
+        pol.predict(img.astype(np.float32))
+    with pytest.raises(ValueError, match="rig is"):
+        pol.predict(img[:50])
+    with pytest.raises(ValueError, match="unknown command"):
+        pol.predict(img, "fly")
+    with pytest.raises(ValueError, match="unknown sampler"):
+        pol.predict(img, sampler="euler")
+
+
+def test_obstacle_guidance_pushes_points_out():
+    # an x0-predicting model whose head is zero puts every point at the normalizer's mean,
+    # (0, 0.3) -> pixel (191.5, 61.9): inside the obstacle below
+    torch.manual_seed(0)
+    pol = ContourDiffPolicy(ContourDiff(SMALL).eval(), SchedulerConfig(prediction_type="sample"), default_rig())
+    img = np.full((96, 384, 3), 100, np.uint8)
+    om = np.zeros((96, 384), bool)
+    om[20:90, 100:300] = True  # a big obstacle in the middle
+    f = obstacle_fields(om)
+    assert f[0, 55, 200] > 30 and f[0, 0, 0] == 0
+
+    def inside(cs):
+        px = ((cs + 1) / 2 * np.array([384, 96]) - 0.5).round().astype(int)
+        px = np.clip(px, 0, [383, 95])
+        return om[px[..., 1], px[..., 0]].mean()
+
+    free = pol.predict(img, None, k=6, seed=0)
+    guided = pol.predict(img, None, k=6, seed=0, obstacle_masks=om)
+    assert inside(guided) < 0.5 * inside(free) and inside(guided) < 0.05
+
+
+def test_checkpoint_round_trip(tmp_path):
+    pol = _policy(seed=3)
+    cfg = {"method": "contourdiff", "model": SMALL.to_dict(), "scheduler": SchedulerConfig().to_dict(),
+           "rig": default_rig().to_dict()}
+    save_checkpoint(tmp_path / "ck", pol.model.state_dict(), cfg, extra={"templates": torch.ones(6, 50, 2)})
+    w, c, extra = load_checkpoint(tmp_path / "ck")
+    assert c == json.loads(json.dumps(cfg)) and torch.equal(extra["templates"], torch.ones(6, 50, 2))
+    pol2 = ContourDiffPolicy.from_checkpoint(tmp_path / "ck")
+    img = np.random.default_rng(1).integers(0, 255, (96, 384, 3), dtype=np.uint8)
+    assert np.array_equal(pol.predict(img, 2, k=2), pol2.predict(img, 2, k=2))
+    with pytest.raises(FileNotFoundError, match="not a checkpoint"):
+        ContourDiffPolicy.from_checkpoint(tmp_path / "nothing")
