@@ -215,7 +215,9 @@ def validate(method: _Method, model: torch.nn.Module, val: dict, rig_dict: dict)
             "val_offroad_overlap": float(a[:, 2].mean())}
 
 
-def train(data_dir: str, run_dir: str, cfg: TrainConfig, progress: bool = True) -> Path:
+def train(data_dir: str, run_dir: str, cfg: TrainConfig, progress: bool = True, stop_at: int | None = None) -> Path:
+    """Train (or resume) into run_dir; returns the checkpoint folder. `stop_at` ends this run early
+    at that step, as a kill right after a checkpoint would (tests, time-boxed runs)."""
     if cfg.method not in METHODS:
         raise ValueError(f"unknown method {cfg.method!r}; expected one of {', '.join(METHODS)}")
     torch.set_num_threads(cfg.threads)
@@ -283,7 +285,8 @@ def train(data_dir: str, run_dir: str, cfg: TrainConfig, progress: bool = True) 
                file=sys.stderr)
     model.train()
     t_last = time.time()
-    while step < cfg.iters:
+    end = cfg.iters if stop_at is None else min(cfg.iters, stop_at)
+    while step < end:
         idx = torch.randint(0, F_train, (cfg.batch,), generator=g)
         for pg in opt.param_groups:
             pg["lr"] = lr_at(step, cfg)
@@ -312,7 +315,7 @@ def train(data_dir: str, run_dir: str, cfg: TrainConfig, progress: bool = True) 
                     w.writeheader()
                 w.writerow(row)
             tqdm.write(json.dumps(row), file=sys.stderr)
-        if step % cfg.ckpt_interval == 0 or step == cfg.iters or row is not None:
+        if step % cfg.ckpt_interval == 0 or step == end or row is not None:
             save_state()
             save_ema_checkpoint({"step": step, "train_elapsed_s": round(elapsed, 1),
                                  **({"last_val": row} if row else {})})

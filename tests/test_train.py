@@ -1,0 +1,49 @@
+import json
+
+import pytest
+import torch
+
+from perception.checkpoint import load_checkpoint, load_tensors
+from perception.model import ModelConfig
+from perception.train import TrainConfig, train
+
+TINY = ModelConfig(d_model=32, n_heads=2, n_layers=2, enc_channels=(8, 16, 16, 16))
+
+
+def _cfg(method="contourdiff", iters=4):
+    return TrainConfig(method=method, iters=iters, batch=4, samples_per_image=2, warmup=2, val_interval=100,
+                       ckpt_interval=1, val_images=4, model=TINY)
+
+
+def test_resume_after_kill_gives_the_same_weights(tiny_dataset, tmp_path):
+    straight = train(str(tiny_dataset), str(tmp_path / "a"), _cfg(), progress=False)
+    train(str(tiny_dataset), str(tmp_path / "b"), _cfg(), progress=False, stop_at=2)  # "killed" at step 2
+    assert json.loads((tmp_path / "b" / "state.json").read_text())["step"] == 2
+    resumed = train(str(tiny_dataset), str(tmp_path / "b"), _cfg(), progress=False)
+    wa, ca, _ = load_checkpoint(straight)
+    wb, cb, _ = load_checkpoint(resumed)
+    for k in wa:
+        assert torch.equal(wa[k], wb[k]), k
+    sa = load_tensors(tmp_path / "a" / "state.safetensors")
+    sb = load_tensors(tmp_path / "b" / "state.safetensors")
+    assert all(torch.equal(sa[k], sb[k]) for k in sa if k.startswith("model."))
+    # the checkpoint carries what inference needs
+    assert ca["rig"]["cameras"][0]["intrinsics"]["width"] == 128 and "manifest_sha256" in ca["data"]
+    assert (tmp_path / "a" / "metrics.csv").exists()
+    assert not list(tmp_path.rglob("*.tmp"))
+
+
+def test_other_config_on_the_same_run_is_refused(tiny_dataset, tmp_path):
+    train(str(tiny_dataset), str(tmp_path / "r"), _cfg(iters=1), progress=False)
+    with pytest.raises(ValueError, match="another configuration"):
+        train(str(tiny_dataset), str(tmp_path / "r"), TrainConfig(iters=2, batch=8, model=TINY), progress=False)
+
+
+@pytest.mark.parametrize("method", ["segmentation", "mask_diffusion"])
+def test_baselines_train_and_load(tiny_dataset, tmp_path, method):
+    from perception.baselines import load_baseline
+    ck = train(str(tiny_dataset), str(tmp_path / method), _cfg(method, iters=2), progress=False)
+    net, cfg = load_baseline(ck)
+    assert cfg["method"] == method
+    img = torch.zeros(1, 96, 384, 3, dtype=torch.uint8)
+    assert net.predict_masks(img, k=2).shape == (1, 2, 96, 384)
