@@ -31,7 +31,7 @@ LOWRES_STRIDE = 4
 
 @dataclass(frozen=True)
 class BaselineConfig:
-    enc_channels: tuple[int, ...] = (32, 64, 96, 128)
+    enc_channels: tuple[int, ...] = (16, 32, 64, 96)
     image_mean: tuple[float, float, float] = (0.45, 0.45, 0.45)
     image_std: tuple[float, float, float] = (0.25, 0.25, 0.25)
     dec_channels: int = 64

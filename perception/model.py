@@ -34,9 +34,9 @@ class ModelConfig:
     n_points: int = 50
     d_model: int = 128
     n_heads: int = 4
-    n_layers: int = 6
+    n_layers: int = 4
     mlp_ratio: float = 2.0
-    enc_channels: tuple[int, ...] = (32, 64, 96, 128)  # strides 2, 4, 8, 16
+    enc_channels: tuple[int, ...] = (16, 32, 64, 96)  # strides 2, 4, 8, 16
     fourier_freqs: int = 10
     image_mean: tuple[float, float, float] = (0.45, 0.45, 0.45)
     image_std: tuple[float, float, float] = (0.25, 0.25, 0.25)

@@ -38,7 +38,7 @@ class TrainConfig:
     method: str = "contourdiff"
     iters: int = 6000
     batch: int = 32  # images per iteration
-    samples_per_image: int = 4  # noise draws per image (the encoder runs once per image)
+    samples_per_image: int = 2  # noise draws per image (the encoder runs once per image)
     lr: float = 3e-4
     weight_decay: float = 1e-4
     warmup: int = 300
