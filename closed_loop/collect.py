@@ -45,9 +45,14 @@ class CollectConfig:
     traffic: float = 1.0
     randomize_appearance: bool = False
     # log every k-th policy step, per command, so that commands get similar frame counts
+    # (measured on 60 pilot episodes: intersection episodes are long, lane changes short)
     frame_stride: dict[str, int] = field(default_factory=lambda: {
-        "turn_left": 2, "turn_right": 2, "go_straight": 2,
+        "turn_left": 3, "turn_right": 2, "go_straight": 3,
         "follow_lane": 2, "change_lane_left": 1, "change_lane_right": 1})
+    # while the ego stands still (waiting to turn) consecutive frames are near copies and carry no
+    # visible corridor: log only every `stationary_stride`-th of those steps
+    stationary_speed: float = 0.5
+    stationary_stride: int = 10
     label: LabelConfig = field(default_factory=LabelConfig)
     camera: FrontCameraConfig = field(default_factory=FrontCameraConfig)
 
@@ -86,7 +91,8 @@ def run_episode(index: int, cfg: CollectConfig, out_dir: str) -> dict:
         ego = u.vehicle
         poses.append(vehicle_world_pose(ego))
         speeds.append(float(ego.speed))
-        if step % stride == 0:
+        k = stride * (cfg.stationary_stride if ego.speed < cfg.stationary_speed else 1)
+        if step % k == 0:
             frames.append((step, cam.render(u.road, ego)))
         a = expert.act()
         actions.append(a)
