@@ -1,0 +1,140 @@
+"""Scenarios (closed_loop.scenarios) and the rule-based expert (closed_loop.expert)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from highway_env.vehicle.behavior import IDMVehicle
+
+from closed_loop.expert import Expert, rollout
+from closed_loop.frames import vehicle_world_pose
+from closed_loop.scenarios import (IDM_DEFAULTS, INTERSECTION_DESTINATIONS, SCENARIOS, EpisodeMonitor,
+                                   command_completed, make_env, scenario_for_command)
+from perception.commands import COMMANDS
+from perception.geometry import world_to_ego, wrap_angle
+
+
+def _positions(env) -> np.ndarray:
+    return np.array([v.position for v in env.unwrapped.road.vehicles])
+
+
+def _ego_states(env, actions) -> np.ndarray:
+    ego = env.unwrapped.vehicle
+    out = [[*ego.position, ego.heading, ego.speed]]
+    for a in actions:
+        env.step(a)
+        out.append([*ego.position, ego.heading, ego.speed])
+    return np.array(out)
+
+
+def test_every_command_has_a_scenario():
+    for command in COMMANDS:
+        sc = scenario_for_command(command)
+        assert command in sc.commands and sc.supports(command)
+        assert sc.policy_frequency == 10 and sc.simulation_frequency % sc.policy_frequency == 0
+    for command in ("turn_left", "turn_right", "go_straight"):
+        assert scenario_for_command(command).scenario_class == "intersection"
+    for command in ("change_lane_left", "change_lane_right"):
+        assert scenario_for_command(command, 5).scenario_class == "multi_lane"
+    # follow_lane comes from both road types, chosen by seed
+    assert {scenario_for_command("follow_lane", s).scenario_class for s in range(4)} == {"multi_lane", "curved_road"}
+    assert set(INTERSECTION_DESTINATIONS.values()) == {"o1", "o2", "o3"}
+
+
+def test_unknown_command_raises_naming_it():
+    with pytest.raises(ValueError, match="fly_up"):
+        scenario_for_command("fly_up")
+    with pytest.raises(ValueError, match="17"):
+        scenario_for_command(17)
+    with pytest.raises(ValueError, match="turn_left"):
+        make_env("highway", "turn_left", 0)  # the highway scenario has no intersection
+    with pytest.raises(ValueError, match="nowhere"):
+        make_env("nowhere", "follow_lane", 0)
+
+
+@pytest.mark.parametrize("name,command", [("intersection", "turn_left"), ("highway", "change_lane_right"),
+                                          ("curved_road", "follow_lane")])
+def test_make_env_is_deterministic(name, command):
+    a, b, c = make_env(name, command, 11), make_env(name, command, 11), make_env(name, command, 12)
+    pa, pb = _positions(a), _positions(b)
+    assert pa.shape == pb.shape and np.array_equal(pa, pb)
+    assert not (pa.shape == _positions(c).shape and np.array_equal(pa, _positions(c)))
+    ego = a.unwrapped.vehicle
+    assert type(ego).__name__ == "Vehicle"  # the env's own plain continuous-action ego
+    assert a.unwrapped.config["action"]["type"] == "ContinuousAction"
+    assert a.unwrapped.config["action"]["dynamical"] is False
+    sc = SCENARIOS[name]
+    if sc.scenario_class == "multi_lane":
+        lane = ego.lane_index[2]
+        assert 0 <= lane + 1 < sc.config["lanes_count"]  # a change to the right is possible
+
+
+def _stepped(name: str, seed: int, action: np.ndarray, n: int):
+    env = make_env(name, "follow_lane", seed)
+    for _ in range(n):
+        env.step(action)
+    return env
+
+
+def test_idm_class_attribute_leak_is_guarded():
+    """intersection-v0 rewrites the IDM class attributes of its traffic on every reset; a world
+    made afterwards must not change (its traffic would drive differently: 5 m apart in 2 s)."""
+    action = np.array([0.1, 0.0])
+    before = _positions(_stepped("highway", 3, action, 20))
+    make_env("intersection", "go_straight", 3)
+    assert IDMVehicle.DISTANCE_WANTED == IDM_DEFAULTS["DISTANCE_WANTED"]
+    assert IDMVehicle.COMFORT_ACC_MAX == IDM_DEFAULTS["COMFORT_ACC_MAX"]
+    assert IDMVehicle.COMFORT_ACC_MIN == IDM_DEFAULTS["COMFORT_ACC_MIN"]
+    after = _positions(_stepped("highway", 3, action, 20))
+    assert np.array_equal(before, after)
+
+
+def test_frames_lane_change_left_ends_left_and_left_turn_yaws_left():
+    r = rollout("highway", "change_lane_left", 4)
+    assert r.success and not r.crashed
+    start = _world_pose(r.states[0])
+    y_end = world_to_ego(_world_pose(r.states[-1])[None, :2], start)[0, 1]
+    assert y_end > 3.0  # one lane (4 m) to the LEFT: +y in the ISO ego frame
+
+    r = rollout("highway", "change_lane_right", 4)
+    assert r.success and not r.crashed
+    y_end = world_to_ego(_world_pose(r.states[-1])[None, :2], _world_pose(r.states[0]))[0, 1]
+    assert y_end < -3.0
+
+    r = rollout("intersection", "turn_left", 2, traffic=0.0)
+    assert r.success and not r.crashed
+    yaw = float(wrap_angle(_world_pose(r.states[-1])[2] - _world_pose(r.states[0])[2]))
+    assert yaw > np.radians(70)  # counter-clockwise in the ISO frame
+
+
+def _world_pose(state: np.ndarray) -> np.ndarray:
+    class _V:  # the minimal vehicle view vehicle_world_pose needs
+        position, heading = np.asarray(state[:2]), float(state[2])
+    return vehicle_world_pose(_V)
+
+
+@pytest.mark.parametrize("name,command,seed", [("intersection", "turn_left", 6), ("highway", "change_lane_left", 1)])
+def test_replay_reproduces_the_expert_trajectory(name, command, seed):
+    r = rollout(name, command, seed, max_steps=60)
+    assert np.all(np.abs(r.actions) <= 1.0)
+    assert np.allclose(r.actions[:, 0] * 5.0, r.actions_physical[:, 0], atol=1e-12)
+    assert np.allclose(r.actions[:, 1] * np.pi / 4, r.actions_physical[:, 1], atol=1e-12)
+    replay = _ego_states(make_env(name, command, seed), r.actions)
+    assert replay.shape == r.states.shape
+    assert np.max(np.abs(replay[:, :2] - r.states[:, :2])) < 1e-9
+
+
+@pytest.mark.parametrize("command", ["turn_left", "turn_right", "go_straight"])
+def test_intersection_episode_completes_without_collision(command):
+    sc = SCENARIOS["intersection"]
+    env = make_env(sc, command, 1)
+    expert = Expert(env, command, sc)
+    mon = EpisodeMonitor.start(env, sc, command)
+    for _ in range(sc.max_steps):
+        env.step(expert.act())
+        mon.update(env)
+        if mon.status(env).done:
+            break
+    status = mon.status(env)
+    assert not status.crashed and status.success, (status, mon.steps)
+    assert command_completed(env, command, mon)
+    assert env.unwrapped.vehicle.lane_index[1] == INTERSECTION_DESTINATIONS[command]
