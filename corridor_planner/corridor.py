@@ -1,0 +1,429 @@
+"""A corridor: ground polygon + centre line + lateral bounds, the form the MPC constrains against.
+
+Frames and units: everything in the ego frame (ISO 8855: x forward, y left, metres, yaw rad CCW),
+the ego at the origin heading along +x.
+
+Centre line: marched from the ego's position along the direction of travel. At each step a
+cross-section perpendicular to the current heading is cast one step ahead; its midpoint is the next
+centre point (heading changes limited by the vehicle's curvature limit). The march ends where the
+cross-section leaves the polygon or becomes narrower than `end_width_m`. The points are smoothed,
+resampled every `ds_m` by arc length and the cross-sections are cast again along the final normals:
+`lo[i] < 0 < hi[i]` are the signed lateral distances (left +) from centre point i to the polygon
+boundary along its left normal, so the chord [lo, hi] is inside the polygon. A point at arc length s
+and lateral offset e is inside the polygon when lo(s) <= e <= hi(s) (exact on the cross-section).
+
+`length` is the arc length of the far end (the stop line for the MPC); `usable_length` also stops
+where the corridor first gets narrower than the vehicle (`vehicle_width_m - width_tolerance_m`).
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+import math
+
+import numpy as np
+import shapely
+from shapely.geometry import Polygon
+
+from perception.labels import EGO_LENGTH, EGO_WIDTH
+
+# the bicycle's largest curvature: sin(atan(0.5 tan(pi/4))) / (L/2)
+KAPPA_MAX = float(np.sin(np.arctan(0.5)) / (EGO_LENGTH / 2))
+
+
+@dataclass(frozen=True)
+class CorridorConfig:
+    """Centre-line extraction and width checks (metres, radians)."""
+
+    march_step_m: float = 1.0
+    march_step_far_m: float = 2.0  # step beyond march_far_from_m (the far image is coarse anyway)
+    march_far_from_m: float = 15.0
+    ds_m: float = 0.5  # resampling step of the centre line
+    max_length_m: float = 120.0
+    max_half_width_m: float = 25.0  # cross-sections are cast this far each way
+    end_width_m: float = 0.6  # the march stops where a cross-section is narrower than this
+    smooth_m: float = 3.0  # moving-average window of the centre points
+    kappa_max: float = KAPPA_MAX  # heading change per metre the march may follow (1/m)
+    vehicle_width_m: float = EGO_WIDTH
+    vehicle_length_m: float = EGO_LENGTH
+    width_tolerance_m: float = 0.02  # narrower than vehicle_width - tolerance: not passable
+    # width repair: corridors of the paper's labels are the car's own swept footprint, i.e. as wide
+    # as the car (+- a pixel); sections at most repair_max_deficit_m narrower than the car are
+    # widened symmetrically about the centre line to vehicle_width + 2 * repair_clearance_m
+    repair_width: bool = True
+    repair_clearance_m: float = 0.15
+    repair_max_deficit_m: float = 0.10
+    repair_max_swing_m: float = 1.0  # cap of the curve allowance (see _turn_extents)
+    min_usable_length_m: float = 4.0  # shorter usable corridors fail the feasibility check
+    back_extension_m: float = 2.0  # centre line continued straight behind the ego (s < 0)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def polygon_edges(poly: Polygon) -> tuple[np.ndarray, np.ndarray]:
+    """All ring edges of a polygon (exterior and holes) -> (a (M, 2), b (M, 2)) segment ends."""
+    rings = [np.asarray(poly.exterior.coords)] + [np.asarray(r.coords) for r in poly.interiors]
+    a = np.concatenate([r[:-1] for r in rings], 0)
+    b = np.concatenate([r[1:] for r in rings], 0)
+    return a, b
+
+
+def cast_cross_sections(a: np.ndarray, b: np.ndarray, origins: np.ndarray, normals: np.ndarray,
+                        max_t: float = 1e3) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Intersect lines o + t n with the edges (a, b) of a polygon.
+
+    origins, normals: (S, 2). Returns (t_minus (S,), t_plus (S,), inside (S,)): the nearest
+    boundary crossings below and above t = 0 (clipped to +-max_t) and whether o is inside
+    (odd number of crossings for t > 0).
+    """
+    o = origins[:, None, :]
+    n = normals[:, None, :]
+    e = (b - a)[None]
+    ao = a[None] - o
+    den = n[..., 0] * e[..., 1] - n[..., 1] * e[..., 0]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = (ao[..., 0] * e[..., 1] - ao[..., 1] * e[..., 0]) / den
+        u = (ao[..., 0] * n[..., 1] - ao[..., 1] * n[..., 0]) / den
+    hit = (np.abs(den) > 1e-12) & (u >= 0.0) & (u < 1.0)
+    tp = np.where(hit & (t > 0), t, np.inf).min(1)
+    tm = np.where(hit & (t <= 0), t, -np.inf).max(1)
+    inside = (np.count_nonzero(hit & (t > 0), axis=1) % 2) == 1
+    return np.clip(tm, -max_t, 0.0), np.clip(tp, 0.0, max_t), inside
+
+
+class _Caster:
+    """Single-line version of cast_cross_sections with the edge data prepared once (the march
+    casts one line per step, where numpy's per-call overhead dominates)."""
+
+    def __init__(self, a: np.ndarray, b: np.ndarray):
+        self.ax, self.ay = a[:, 0].copy(), a[:, 1].copy()
+        self.ex, self.ey = (b - a)[:, 0].copy(), (b - a)[:, 1].copy()
+
+    def __call__(self, o: np.ndarray, n: np.ndarray, max_t: float):
+        nx, ny = float(n[0]), float(n[1])
+        aox = self.ax - float(o[0])
+        aoy = self.ay - float(o[1])
+        den = nx * self.ey - ny * self.ex
+        ok = np.abs(den) > 1e-12
+        den = np.where(ok, den, 1.0)
+        t = (aox * self.ey - aoy * self.ex) / den
+        u = (aox * ny - aoy * nx) / den
+        hit = ok & (u >= 0.0) & (u < 1.0)
+        th = t[hit]
+        pos = th[th > 0]
+        neg = th[th <= 0]
+        tp = min(float(pos.min()), max_t) if len(pos) else max_t
+        tm = max(float(neg.max()), -max_t) if len(neg) else -max_t
+        return tm, tp, (len(pos) % 2) == 1
+
+
+def _smooth(pts: np.ndarray, window: int) -> np.ndarray:
+    """Moving average along a polyline (K, 2), first point fixed, window shrinking at the ends."""
+    if window <= 1 or len(pts) < 3:
+        return pts
+    half = window // 2
+    c = np.concatenate([np.zeros((1, 2)), np.cumsum(pts, 0)], 0)
+    idx = np.arange(len(pts))
+    h = np.minimum(half, np.minimum(idx, len(pts) - 1 - idx))
+    out = (c[idx + h + 1] - c[idx - h]) / (2 * h + 1)[:, None]
+    out[0] = pts[0]
+    return out
+
+
+def resample_polyline(pts: np.ndarray, ds: float) -> tuple[np.ndarray, np.ndarray]:
+    """Polyline (K, 2) -> (s (S,), points (S, 2)) every ds metres of arc length (last point kept)."""
+    seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+    keep = np.concatenate([[True], seg > 1e-9])
+    pts = pts[keep]
+    cum = np.concatenate([[0.0], np.cumsum(seg[seg > 1e-9])])
+    if cum[-1] <= 0:
+        return np.zeros(1), pts[:1]
+    s = np.arange(0.0, cum[-1], ds)
+    if cum[-1] - s[-1] > 1e-6:
+        s = np.append(s, cum[-1])
+    return s, np.stack([np.interp(s, cum, pts[:, 0]), np.interp(s, cum, pts[:, 1])], 1)
+
+
+@dataclass
+class Corridor:
+    """Centre line and lateral bounds of a corridor polygon, ego frame (m, rad).
+
+    s (S,): arc length from the ego; centre (S, 2); heading (S,) unwrapped; curvature (S,) 1/m;
+    lo (S,) <= 0 <= hi (S,): right/left chord ends (m, left positive) along the left normal;
+    length: arc length of the far end (stop line); usable_length: also stops at the first section
+    narrower than the vehicle; ok / reason: the feasibility check.
+    """
+
+    polygon: Polygon
+    s: np.ndarray
+    centre: np.ndarray
+    heading: np.ndarray
+    curvature: np.ndarray
+    lo: np.ndarray
+    hi: np.ndarray
+    length: float
+    usable_length: float
+    ok: bool
+    reason: str
+    config: CorridorConfig = field(default_factory=CorridorConfig)
+    _edges: tuple | None = field(default=None, repr=False)
+    raw_polygon: Polygon | None = None  # the polygon before the width repair
+
+    def __post_init__(self):
+        if self.raw_polygon is None:
+            self.raw_polygon = self.polygon
+
+    @property
+    def width(self) -> np.ndarray:
+        return self.hi - self.lo
+
+    @property
+    def normal(self) -> np.ndarray:
+        """(S, 2) left normals."""
+        return np.stack([-np.sin(self.heading), np.cos(self.heading)], 1)
+
+    @property
+    def tangent(self) -> np.ndarray:
+        return np.stack([np.cos(self.heading), np.sin(self.heading)], 1)
+
+    def windowed_bounds(self, window_m: float) -> tuple[np.ndarray, np.ndarray]:
+        """(lo, hi) where each section takes the tightest bounds within +-window_m of it (cached)."""
+        k = int(round(window_m / max(self.config.ds_m, 1e-9)))
+        if k <= 0:
+            return self.lo, self.hi
+        cache = self.__dict__.setdefault("_win_cache", {})
+        if k not in cache:
+            lo = np.lib.stride_tricks.sliding_window_view(np.pad(self.lo, k, mode="edge"), 2 * k + 1).max(1)
+            hi = np.lib.stride_tricks.sliding_window_view(np.pad(self.hi, k, mode="edge"), 2 * k + 1).min(1)
+            cache[k] = (lo, hi)
+        return cache[k]
+
+    def min_width(self, s_max: float | None = None) -> float:
+        """Narrowest cross-section up to arc length s_max (default: the whole centre line)."""
+        m = self.s <= (self.length if s_max is None else s_max)
+        return float(self.width[m].min()) if m.any() else 0.0
+
+    def interp(self, s: np.ndarray) -> dict[str, np.ndarray]:
+        """Centre-line quantities at arc lengths s (clamped to [0, s[-1]])."""
+        s = np.clip(np.asarray(s, dtype=np.float64), self.s[0], self.s[-1])
+        return {
+            "centre": np.stack([np.interp(s, self.s, self.centre[:, 0]), np.interp(s, self.s, self.centre[:, 1])], -1),
+            "heading": np.interp(s, self.s, self.heading),
+            "curvature": np.interp(s, self.s, self.curvature),
+            "lo": np.interp(s, self.s, self.lo),
+            "hi": np.interp(s, self.s, self.hi),
+        }
+
+    def project(self, points: np.ndarray, s_guess: np.ndarray | None = None,
+                window_m: float = 8.0) -> tuple[np.ndarray, np.ndarray]:
+        """Points (N, 2) -> (s (N,), lateral offset e (N,), left +) of their nearest centre-line point.
+
+        With s_guess (N,), only segments within window_m of the guess are searched (keeps the
+        projection on the right branch of a curved path). Beyond the ends, s is extrapolated
+        along the end tangents (s < 0 or s > s[-1]).
+        """
+        p = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+        C = self.centre
+        nS = len(C)
+        # nearest centre sample (optionally within the window), then the two segments beside it
+        dx = p[:, 0, None] - C[None, :, 0]
+        dy = p[:, 1, None] - C[None, :, 1]
+        d2 = dx * dx + dy * dy
+        if s_guess is not None:
+            sg = np.asarray(s_guess, dtype=np.float64).reshape(-1)
+            far = np.abs(self.s[None, :] - sg[:, None]) > window_m
+            d2w = np.where(far, np.inf, d2)
+            ok = np.isfinite(d2w).any(1)
+            d2 = np.where(ok[:, None], d2w, d2)
+        i = np.argmin(d2, axis=1)
+        best_s = np.empty(len(p))
+        best_e = np.empty(len(p))
+        best_d = np.full(len(p), np.inf)
+        for j in (np.maximum(i - 1, 0), np.minimum(i, nS - 2)):
+            a = C[j]
+            d = C[j + 1] - a
+            L2 = np.maximum((d * d).sum(1), 1e-12)
+            r = p - a
+            t = (r * d).sum(1) / L2
+            lo_t = np.where(j == 0, -np.inf, 0.0)
+            hi_t = np.where(j == nS - 2, np.inf, 1.0)
+            t = np.clip(t, lo_t, hi_t)
+            q = a + t[:, None] * d
+            dd = ((p - q) ** 2).sum(1)
+            seglen = np.sqrt(L2)
+            e = (d[:, 0] * r[:, 1] - d[:, 1] * r[:, 0]) / seglen
+            better = dd < best_d
+            best_d = np.where(better, dd, best_d)
+            best_s = np.where(better, self.s[j] + t * seglen, best_s)
+            best_e = np.where(better, e, best_e)
+        return best_s, best_e
+
+    def contains(self, points: np.ndarray) -> np.ndarray:
+        p = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+        return shapely.contains_xy(self.polygon, p[:, 0], p[:, 1])
+
+    def exterior(self) -> np.ndarray:
+        from corridor_planner.backproject import polygon_exterior
+        return polygon_exterior(self.polygon)
+
+    def transformed(self, dx: float, dy: float, dyaw: float) -> "Corridor":
+        """This corridor seen from a new ego pose (dx, dy, dyaw) given in this corridor's frame.
+
+        The centre line is re-extracted from the moved polygon (so s starts at the new pose)."""
+        c, s = np.cos(dyaw), np.sin(dyaw)
+        poly = shapely.affinity.affine_transform(self.polygon, [c, s, -s, c, -(c * dx + s * dy), s * dx - c * dy])
+        return build_corridor(poly, self.config)
+
+
+def build_corridor(polygon, cfg: CorridorConfig = CorridorConfig(), start=(0.0, 0.0, 0.0)) -> Corridor:
+    """Ground polygon (shapely Polygon or (M, 2), ego frame m) -> Corridor.
+
+    start: (x, y, yaw) where the centre line begins (the ego: the origin heading +x). Never raises
+    for a bad polygon: returns a corridor with ok=False and a reason ("start_outside",
+    "too_short", "too_narrow", ...); its arrays then hold at least the start point.
+    """
+    poly = polygon if isinstance(polygon, Polygon) else Polygon(np.asarray(polygon, dtype=np.float64))
+    if not poly.is_valid:
+        from corridor_planner.backproject import _repair
+        poly = _repair(poly, np.asarray(start[:2], dtype=np.float64)) or Polygon()
+    p = np.array(start[:2], dtype=np.float64)
+    h = float(start[2])
+    if poly.is_empty:
+        return _degenerate(poly, p, h, cfg, "empty_polygon")
+    a, b = polygon_edges(poly)
+    W = cfg.max_half_width_m
+    cast = _Caster(a, b)
+    inside0 = cast(p, np.array([-np.sin(h), np.cos(h)]), W)[2]
+    if not inside0:
+        return _degenerate(poly, p, h, cfg, "start_outside", (a, b))
+    pts = [p.copy()]
+    s = 0.0
+    end_extra = 0.0
+    while s < cfg.max_length_m:
+        step = cfg.march_step_m if s < cfg.march_far_from_m else cfg.march_step_far_m
+        max_dh = cfg.kappa_max * step * 1.5
+        dirv = np.array([np.cos(h), np.sin(h)])
+        n = np.array([-dirv[1], dirv[0]])
+        q = p + step * dirv
+        tm, tp, inside = cast(q, n, W)
+        if (not inside or tp - tm < cfg.end_width_m or tm <= -W + 1e-9 or tp >= W - 1e-9):
+            # far end: distance from p straight ahead to the boundary
+            _, tf, _ = cast(p, dirv, 2 * step)
+            end_extra = float(min(tf, step))
+            break
+        mid = q + 0.5 * (tm + tp) * n
+        hn = float(np.arctan2(mid[1] - p[1], mid[0] - p[0]))
+        dh = (hn - h + np.pi) % (2 * np.pi) - np.pi
+        if abs(dh) <= max_dh:
+            h, p = hn, mid
+        else:
+            h = h + float(np.clip(dh, -max_dh, max_dh))
+            p = p + step * np.array([np.cos(h), np.sin(h)])
+        s += float(np.linalg.norm(pts[-1] - p))
+        pts.append(p.copy())
+    pts_a = np.asarray(pts)
+    if len(pts_a) >= 2 and end_extra > 1e-6:
+        last_dir = pts_a[-1] - pts_a[-2]
+        last_dir /= max(np.linalg.norm(last_dir), 1e-9)
+        pts_a = np.vstack([pts_a, pts_a[-1] + end_extra * last_dir])
+    elif len(pts_a) == 1 and end_extra > 1e-6:
+        pts_a = np.vstack([pts_a, pts_a[-1] + end_extra * np.array([np.cos(h), np.sin(h)])])
+    if len(pts_a) < 2:
+        return _degenerate(poly, pts_a[0], h, cfg, "too_short", (a, b))
+    _, even = resample_polyline(pts_a, 1.0)
+    sm = _smooth(even, int(round(cfg.smooth_m / 1.0)) | 1)
+    ss, cen = resample_polyline(sm, cfg.ds_m)
+    if len(ss) < 2:
+        return _degenerate(poly, pts_a[0], h, cfg, "too_short", (a, b))
+    d = np.gradient(cen, ss, axis=0)
+    heading = np.unwrap(np.arctan2(d[:, 1], d[:, 0]))
+    heading[0] = heading[1] if len(heading) > 2 else heading[0]
+    k = int(round(cfg.smooth_m / cfg.ds_m)) | 1
+    curv = np.gradient(heading, ss)
+    curv = _smooth(np.stack([curv, curv], 1), k)[:, 0]
+    curv[0] = curv[1] if len(curv) > 1 else 0.0
+    # extend the centre line straight back over the vehicle (s < 0): the bounds of the rear body
+    # points in the first stages come from the ground beside and behind the ego
+    n_back = int(math.floor(cfg.back_extension_m / cfg.ds_m + 1e-9))
+    if n_back > 0:
+        sb = -cfg.ds_m * np.arange(n_back, 0, -1)
+        t0 = np.array([math.cos(heading[0]), math.sin(heading[0])])
+        cen = np.vstack([cen[0] + sb[:, None] * t0, cen])
+        ss = np.concatenate([sb, ss])
+        heading = np.concatenate([np.full(n_back, heading[0]), heading])
+        curv = np.concatenate([np.zeros(n_back), curv])
+    normals = np.stack([-np.sin(heading), np.cos(heading)], 1)
+    lo, hi, ins = cast_cross_sections(a, b, cen, normals, W)
+    # a smoothed point outside the polygon: fall back to a zero-width section (not passable)
+    lo = np.where(ins, lo, 0.0)
+    hi = np.where(ins, hi, 0.0)
+    raw = poly
+    if cfg.repair_width:
+        # sections at most `repair_max_deficit_m` narrower than the car are widened to the repaired
+        # width (a tube along the centre line); narrower ones end the usable corridor
+        narrow0 = ((hi - lo) < cfg.vehicle_width_m - cfg.repair_max_deficit_m) & (ss >= 0)
+        n_rep = int(np.argmax(narrow0)) if narrow0.any() else len(ss)
+        half = cfg.vehicle_width_m / 2 + cfg.repair_clearance_m
+        # on a curve the rear swings in and the front swings out (kinematic bicycle)
+        # (the body spans +-L/2 along the path: use the curvature over that window)
+        kw = max(1, int(round(cfg.vehicle_length_m / 2 / cfg.ds_m)))
+        kpad = np.pad(curv, kw, mode="edge")
+        win = np.lib.stride_tricks.sliding_window_view(kpad, 2 * kw + 1)
+        k_left = np.maximum(win.max(1), 0.0)  # left-hand curvature in the window
+        k_right = np.maximum(-win.min(1), 0.0)
+        ext_in_l, ext_out_l = _turn_extents(k_left, cfg)
+        ext_in_r, ext_out_r = _turn_extents(k_right, cfg)
+        # left-hand curve: the left side is inside; right-hand curve: the left side is outside
+        need_l = half + np.minimum(np.maximum(ext_in_l, ext_out_r), cfg.repair_max_swing_m)
+        need_r = half + np.minimum(np.maximum(ext_out_l, ext_in_r), cfg.repair_max_swing_m)
+        if n_rep >= 2 and np.any((hi[:n_rep] < need_l[:n_rep]) | (-lo[:n_rep] < need_r[:n_rep])):
+            # tube vertices half-way between the sections, so no section passes through a vertex
+            # (and its ends a quarter step beyond the first and last section for the same reason)
+            q = 0.25 * cfg.ds_m
+            sm_ = np.concatenate([[ss[0] - q], 0.5 * (ss[:n_rep - 1] + ss[1:n_rep]), [ss[n_rep - 1] + q]])
+            cm = np.stack([np.interp(sm_, ss, cen[:, 0]), np.interp(sm_, ss, cen[:, 1])], 1)
+            hm = np.interp(sm_, ss, heading)
+            cm[0] -= q * np.array([np.cos(hm[0]), np.sin(hm[0])])  # np.interp does not extrapolate
+            cm[-1] += q * np.array([np.cos(hm[-1]), np.sin(hm[-1])])
+            nm = np.stack([-np.sin(hm), np.cos(hm)], 1)
+            wl = np.interp(sm_, ss, need_l)[:, None]
+            wr = np.interp(sm_, ss, need_r)[:, None]
+            tube = Polygon(np.vstack([cm + wl * nm, (cm - wr * nm)[::-1]]))
+            if not tube.is_valid:
+                tube = shapely.make_valid(tube)
+            from corridor_planner.backproject import _repair
+            merged = _repair(shapely.union(poly, tube), cen[0])
+            if merged is not None and merged.contains(shapely.points(cen[0])):
+                poly = merged
+                a, b = polygon_edges(poly)
+                lo, hi, ins = cast_cross_sections(a, b, cen, normals, W)
+                lo = np.where(ins, lo, 0.0)
+                hi = np.where(ins, hi, 0.0)
+    length = float(ss[-1])
+    narrow = ((hi - lo) < cfg.vehicle_width_m - cfg.width_tolerance_m) & (ss >= 0)
+    # the last passable section (the narrowing may start anywhere after it)
+    usable = max(0.0, float(ss[max(int(np.argmax(narrow)) - 1, 0)])) if narrow.any() else length
+    ok, reason = True, "ok"
+    if usable < cfg.min_usable_length_m:
+        ok, reason = False, ("too_narrow" if narrow.any() and usable < length else "too_short")
+    return Corridor(poly, ss, cen, heading, curv, lo, hi, length, usable, ok, reason, cfg, (a, b), raw)
+
+
+def _turn_extents(kappa: np.ndarray, cfg: CorridorConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Extra room (m) beyond half the vehicle width that the kinematic bicycle (rear axle at the
+    rear bumper, centre of rotation on the rear-axle line) needs inside and outside of its centre's
+    path on a curve of curvature kappa >= 0: the rear inner corner runs at R_rear - W/2 and the front
+    outer corner at sqrt((R_rear + W/2)^2 + L^2), with R_rear = sqrt(R^2 - (L/2)^2)."""
+    L, W = cfg.vehicle_length_m, cfg.vehicle_width_m
+    R = 1.0 / np.maximum(np.abs(kappa), 1e-6)
+    R = np.maximum(R, L / 2 + 0.5)
+    Rr = np.sqrt(R ** 2 - (L / 2) ** 2)
+    ext_in = R - Rr
+    ext_out = np.sqrt((Rr + W / 2) ** 2 + L ** 2) - R - W / 2
+    return ext_in, ext_out
+
+
+def _degenerate(poly, p, h, cfg, reason, edges=None) -> Corridor:
+    return Corridor(poly, np.array([0.0, 1e-3]), np.array([p, p + 1e-3 * np.array([np.cos(h), np.sin(h)])]),
+                    np.array([h, h]), np.zeros(2), np.zeros(2), np.zeros(2), 0.0, 0.0, False, reason, cfg, edges)

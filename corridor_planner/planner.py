@@ -1,0 +1,380 @@
+"""The corridor planner: image + command -> candidate corridors -> one corridor -> MPC -> Plan.
+
+Frames and units (DESIGN.md): the ego frame (ISO 8855: x forward, y left, yaw CCW positive, origin
+at the vehicle centre on the ground), metres, seconds, radians; contours in normalized coordinates
+of the stitched rig image. The ego's state at planning time is (0, 0, 0, speed).
+
+Candidate sources:
+- `plan(image, command, speed=...)` calls `corridor_source(image, command) -> (K, 50, 2)`
+  contours given at construction (the learned model will plug in here);
+- `plan_from_contours(contours, command, speed=...)`: contours from anywhere (labels, tests);
+- `plan_from_polygons(polygons, command, speed=...)`: ground polygons (ego frame) directly.
+
+A planner object keeps what must last across frames: the mode selector's hysteresis and kept
+corridor, the MPC's warm start and the last applied control. Nothing here raises on a bad corridor
+or a failed solve: the Plan's status says what happened (a braking trajectory when needed). Bad
+*inputs* (image shape/dtype, NaN speed, unknown command) raise ValueError.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass, field, replace
+from typing import Callable
+
+import numpy as np
+
+from corridor_planner.backproject import (BackprojectConfig, GroundPolygon, backproject_contour,
+                                          polygon_exterior, project_polygon_to_contour)
+from corridor_planner.corridor import Corridor, CorridorConfig, build_corridor
+from corridor_planner.modes import (CandidateView, Manoeuvre, ManoeuvreConfig, ModeSelector,
+                                    SelectorConfig, classify_manoeuvre)
+from corridor_planner.mpc import MPC, MPCConfig, MPCResult, footprint_violation, to_highway_env_action
+from perception.camera import CameraRig, default_rig
+from perception.commands import COMMANDS, command_id
+from perception.contour import N_POINTS
+
+CorridorSource = Callable[[np.ndarray, str], np.ndarray]
+
+
+@dataclass(frozen=True)
+class PlannerConfig:
+    """All settings of the planner; every part has working defaults."""
+
+    backproject: BackprojectConfig = field(default_factory=BackprojectConfig)
+    corridor: CorridorConfig = field(default_factory=CorridorConfig)
+    manoeuvre: ManoeuvreConfig = field(default_factory=ManoeuvreConfig)
+    selector: SelectorConfig = field(default_factory=SelectorConfig)
+    mpc: MPCConfig = field(default_factory=MPCConfig)
+    backend: str = "osqp"  # "osqp" (default) or "casadi" (reference)
+    frame_dt_s: float = 0.1  # assumed time between calls when `elapsed_s` is not given
+    min_target_speed_mps: float = 3.0  # target_speed=None holds max(speed, this)
+    max_speed_mps: float = 60.0  # larger |speed| is rejected as a bad input
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["mpc"] = self.mpc.to_dict()
+        return d
+
+
+@dataclass
+class Candidate:
+    """One sampled corridor. contour (50, 2) normalized (NaN when given so); ok/reason: the
+    back-projection and corridor checks; polygon (M, 2) ego frame m (None when unusable);
+    manoeuvre: its primary label, compatible: every command its geometry allows; features:
+    heading change (deg), lateral offset (m), lengths (m), min width (m); score: the selector's
+    (NaN: rejected, reject_reason says why); selected: the one planned on."""
+
+    index: int
+    contour: np.ndarray | None
+    ok: bool
+    reason: str
+    polygon: np.ndarray | None = None
+    manoeuvre: str | None = None
+    compatible: tuple[str, ...] = ()
+    features: dict = field(default_factory=dict)
+    score: float = float("nan")
+    reject_reason: str = ""
+    selected: bool = False
+    corridor: Corridor | None = field(default=None, repr=False)
+
+
+@dataclass
+class Plan:
+    """A planned trajectory, ego frame at planning time.
+
+    states (T+1, 4): x, y (m), yaw (rad), v (m/s); controls (T, 2): a (m/s^2), delta (rad, ISO:
+    left +); times (T+1,) s; corridor_ground (M, 2): the polygon the plan is constrained to
+    (counter-clockwise, m; empty (0, 2) when there is none); corridor_image (50, 2): its contour in
+    normalized image coordinates (NaN when there is none); candidates: every candidate with its
+    manoeuvre; status: "ok", "ok_soft" (slack used), "overrun" (the car cannot stop inside the
+    corridor any more; it brakes as hard as it may), "fallback_keep" (no candidate fitted the
+    command: the previous corridor is kept), "fallback_brake", or "braking:<reason>" (the MPC
+    failed); selection: the selector's mode; timings: ms per stage.
+    """
+
+    states: np.ndarray
+    controls: np.ndarray
+    times: np.ndarray
+    corridor_ground: np.ndarray
+    corridor_image: np.ndarray
+    candidates: list[Candidate]
+    status: str
+    timings: dict
+    command: str
+    selected: int = -1
+    selection: str = ""
+    mpc_status: str = ""
+    footprint_depth_m: float = float("nan")  # largest depth of the footprint outside corridor_ground
+    info: dict = field(default_factory=dict)
+
+    @property
+    def ok(self) -> bool:
+        return not (self.status.startswith("braking") or self.status == "fallback_brake")
+
+    def first_control(self) -> np.ndarray:
+        """(a, delta) to apply now (ISO: delta > 0 turns left)."""
+        return self.controls[0].copy()
+
+    def highway_env_action(self, acceleration_range=(-5.0, 5.0), steering_range=(-math.pi / 4, math.pi / 4)):
+        """The first control as highway-env's normalized ContinuousAction (steering sign flipped)."""
+        a, d = self.controls[0]
+        return to_highway_env_action(a, d, acceleration_range, steering_range)
+
+
+def _ms(t0: float) -> float:
+    return (time.perf_counter() - t0) * 1e3
+
+
+class CorridorPlanner:
+    """Stateful planner (hysteresis, kept corridor, MPC warm starts). See the module docstring."""
+
+    def __init__(self, rig: CameraRig | None = None, config: PlannerConfig = PlannerConfig(),
+                 corridor_source: CorridorSource | None = None):
+        self.rig = rig if rig is not None else default_rig()
+        self.cfg = config
+        self.corridor_source = corridor_source
+        self.selector = ModeSelector(config.selector)
+        self.mpc = MPC(config.mpc, config.backend)
+        self._last_plan: Plan | None = None
+        self._u_prev = np.zeros(2)
+
+    def reset(self):
+        """Forget everything carried across frames (a new episode)."""
+        self.selector.reset()
+        self.mpc.reset()
+        self._last_plan = None
+        self._u_prev = np.zeros(2)
+
+    # ---- validation ---------------------------------------------------------------------------
+    def validate_image(self, image) -> np.ndarray:
+        H, W = self.rig.height, self.rig.width
+        if not isinstance(image, np.ndarray):
+            raise ValueError(f"image must be a numpy array of shape ({H}, {W}, 3), got {type(image).__name__}")
+        if image.shape != (H, W, 3):
+            raise ValueError(f"image must have shape ({H}, {W}, 3) (the rig's stitched RGB image), got {image.shape}")
+        if image.dtype != np.uint8:
+            detail = ""
+            if np.issubdtype(image.dtype, np.floating):
+                if not np.isfinite(image).all():
+                    detail = "; it contains NaN or inf"
+                elif image.size and (image.min() < 0 or image.max() > 255):
+                    detail = f"; values range {image.min():.3g}..{image.max():.3g}, outside 0..255"
+            raise ValueError(f"image must be uint8 RGB in 0..255, got dtype {image.dtype}{detail}")
+        return image
+
+    def validate_speed(self, speed, name: str = "speed") -> float:
+        try:
+            v = float(speed)
+        except (TypeError, ValueError):
+            raise ValueError(f"{name} must be a number (m/s), got {speed!r}") from None
+        if not math.isfinite(v):
+            raise ValueError(f"{name} must be finite (m/s), got {v}")
+        if abs(v) > self.cfg.max_speed_mps:
+            raise ValueError(f"{name} {v} m/s is outside +-{self.cfg.max_speed_mps} m/s")
+        return v
+
+    @staticmethod
+    def validate_command(command) -> str:
+        return COMMANDS[command_id(command)]  # raises ValueError naming the bad value
+
+    def _validate_contours(self, contours) -> np.ndarray:
+        c = np.asarray(contours, dtype=np.float64)
+        if c.ndim == 2:
+            c = c[None]
+        if c.ndim != 3 or c.shape[-1] != 2 or c.shape[1] < 3 or c.shape[0] < 1:
+            raise ValueError(f"contours must have shape (K, {N_POINTS}, 2) (or ({N_POINTS}, 2)), got {np.shape(contours)}")
+        return c
+
+    # ---- entry points -------------------------------------------------------------------------
+    def plan(self, image: np.ndarray, command: str | int, *, speed: float, target_speed: float | None = None,
+             elapsed_s: float | None = None, ego_motion: tuple[float, float, float] | None = None,
+             context: str | None = None) -> Plan:
+        """Sample candidate corridors for `image` with the corridor source and plan (see
+        plan_from_contours for the keyword arguments)."""
+        t0 = time.perf_counter()
+        image = self.validate_image(image)
+        cmd = self.validate_command(command)
+        if self.corridor_source is None:
+            raise RuntimeError(
+                "CorridorPlanner.plan(image, ...) needs a corridor source: construct the planner with "
+                "corridor_source=callable(image, command) -> (K, 50, 2) contours (the learned model is not "
+                "wired in yet), or call plan_from_contours(contours, command, speed=...)")
+        t1 = time.perf_counter()
+        contours = self.corridor_source(image, cmd)
+        sample_ms = _ms(t1)
+        plan = self.plan_from_contours(contours, cmd, speed=speed, target_speed=target_speed,
+                                       elapsed_s=elapsed_s, ego_motion=ego_motion, context=context)
+        plan.timings["validate"] = plan.timings.get("validate", 0.0) + (t1 - t0) * 1e3
+        plan.timings["sample"] = sample_ms
+        plan.timings["total"] = _ms(t0)
+        return plan
+
+    def plan_from_contours(self, contours, command: str | int, *, speed: float,
+                           target_speed: float | None = None, elapsed_s: float | None = None,
+                           ego_motion: tuple[float, float, float] | None = None,
+                           context: str | None = None) -> Plan:
+        """contours (K, 50, 2) (or (50, 2)) normalized, stitched rig image; command: name or id;
+        speed: current speed (m/s; negative is planned as 0); target_speed: wanted speed (None:
+        hold the current speed, at least `min_target_speed_mps`); elapsed_s: time since the previous
+        call (None: frame_dt_s); ego_motion: the current pose (dx, dy, dyaw) in the previous call's
+        ego frame (None: assume the previous plan was followed); context: "intersection",
+        "multi_lane" or None for the manoeuvre labels."""
+        t0 = time.perf_counter()
+        cmd = self.validate_command(command)
+        v = self.validate_speed(speed)
+        vt = None if target_speed is None else self.validate_speed(target_speed, "target_speed")
+        c = self._validate_contours(contours)
+        timings = {"validate": _ms(t0)}
+        t1 = time.perf_counter()
+        grounds = [backproject_contour(self.rig, ci, self.cfg.backproject) for ci in c]
+        timings["backproject"] = _ms(t1)
+        return self._plan(grounds, list(c), cmd, v, vt, elapsed_s, ego_motion, context, timings, t0)
+
+    def plan_from_polygons(self, polygons, command: str | int, *, speed: float,
+                           target_speed: float | None = None, elapsed_s: float | None = None,
+                           ego_motion: tuple[float, float, float] | None = None,
+                           context: str | None = None, repair_width: bool = False) -> Plan:
+        """Like plan_from_contours with ground polygons ((M, 2) arrays or shapely Polygons, ego
+        frame, m) as the candidates. They are taken as the true free space: no blind zone is added
+        and (unless repair_width) they are not widened (CorridorConfig.repair_width)."""
+        import shapely
+        import shapely.errors
+        from shapely.geometry import Polygon
+
+        t0 = time.perf_counter()
+        cmd = self.validate_command(command)
+        v = self.validate_speed(speed)
+        vt = None if target_speed is None else self.validate_speed(target_speed, "target_speed")
+        grounds = []
+        for p in polygons:
+            try:
+                if isinstance(p, shapely.Geometry):
+                    poly = p
+                else:
+                    arr = np.asarray(p, dtype=np.float64)
+                    if arr.ndim != 2 or arr.shape[1] != 2 or len(arr) < 3 or not np.isfinite(arr).all():
+                        raise ValueError("bad polygon array")
+                    poly = Polygon(arr)
+                bad = (not isinstance(poly, Polygon) or poly.is_empty
+                       or not np.isfinite(shapely.get_coordinates(poly)).all())
+            except (ValueError, TypeError, shapely.errors.GEOSException):
+                bad = True
+            if bad:
+                grounds.append(GroundPolygon(False, "bad_polygon"))
+            else:
+                grounds.append(GroundPolygon(True, "ok", poly, poly))
+        return self._plan(grounds, [None] * len(grounds), cmd, v, vt, elapsed_s, ego_motion, context,
+                          {"validate": _ms(t0), "backproject": 0.0}, t0, repair_width)
+
+    # ---- the pipeline -------------------------------------------------------------------------
+    def _motion(self, elapsed: float, ego_motion):
+        if ego_motion is not None:
+            m = tuple(float(x) for x in ego_motion)
+            if len(m) != 3 or not all(math.isfinite(x) for x in m):
+                raise ValueError(f"ego_motion must be (dx, dy, dyaw) finite, got {ego_motion!r}")
+            return m
+        if self._last_plan is None:
+            return None
+        X, t = self._last_plan.states, self._last_plan.times
+        return (float(np.interp(elapsed, t, X[:, 0])), float(np.interp(elapsed, t, X[:, 1])),
+                float(np.interp(elapsed, t, X[:, 2])))
+
+    def _plan(self, grounds, contours, cmd, v, vt, elapsed_s, ego_motion, context, timings, t0,
+              repair_width: bool | None = None) -> Plan:
+        cfg = self.cfg
+        ccfg = cfg.corridor if repair_width is None else replace(cfg.corridor, repair_width=bool(repair_width))
+        elapsed = cfg.frame_dt_s if elapsed_s is None else float(elapsed_s)
+        if not math.isfinite(elapsed) or elapsed < 0:
+            raise ValueError(f"elapsed_s must be finite and >= 0, got {elapsed_s!r}")
+        motion = self._motion(elapsed, ego_motion)
+        v_plan = max(0.0, v)
+        target = max(v_plan, cfg.min_target_speed_mps) if vt is None else max(0.0, vt)
+        # corridors and manoeuvres
+        t1 = time.perf_counter()
+        cands: list[Candidate] = []
+        views: list[CandidateView] = []
+        for i, (g, ci) in enumerate(zip(grounds, contours)):
+            cont = None if ci is None else np.asarray(ci, dtype=np.float32)
+            if not g.ok:
+                cands.append(Candidate(i, cont, False, g.reason))
+                views.append(CandidateView(None, None, False, g.reason))
+                continue
+            cor = build_corridor(g.polygon, ccfg)
+            cands.append(Candidate(i, cont, cor.ok, cor.reason, polygon_exterior(cor.polygon), corridor=cor))
+            views.append(CandidateView(cor, None, True))
+        timings["corridor"] = _ms(t1)
+        t1 = time.perf_counter()
+        for cand, view in zip(cands, views):
+            cor = view.corridor
+            if cor is None:
+                continue
+            m = classify_manoeuvre(cor.centre[(cor.s >= 0) & (cor.s <= max(cor.usable_length, 1e-6))], context,
+                                   cfg.manoeuvre)
+            view.manoeuvre = m
+            cand.manoeuvre, cand.compatible = m.command, m.compatible
+            cand.features = {"heading_change_deg": m.heading_change_deg, "lateral_offset_m": m.lateral_offset_m,
+                             "length_m": float(cor.length), "usable_length_m": float(cor.usable_length),
+                             "min_width_m": cor.min_width(cor.usable_length)}
+        timings["classify"] = _ms(t1)
+        t1 = time.perf_counter()
+        sel = self.selector.select(views, cmd, motion)
+        for i, cand in enumerate(cands):
+            cand.score = float(sel.scores[i]) if i < len(sel.scores) else float("nan")
+            cand.reject_reason = sel.reasons[i] if i < len(sel.reasons) and sel.reasons[i] != "ok" else ""
+            cand.selected = i == sel.index
+        timings["select"] = _ms(t1)
+        # MPC
+        t1 = time.perf_counter()
+        guess = self.mpc.shifted_guess(motion, elapsed) if (self._last_plan is not None and motion is not None) else None
+        cor = sel.corridor
+        if cor is None:
+            # no corridor at all: brake (the MPC's fallback), checked against the best candidate if any
+            res = self.mpc._brake(np.array([0.0, 0.0, 0.0, v_plan]), self._u_prev, None, "no_corridor", t1)
+            status = "fallback_brake"
+        else:
+            res = self.mpc.solve(cor, v_plan, target, self._u_prev, guess)
+            status = res.status if sel.mode == "selected" or res.status.startswith("braking") else sel.mode
+        timings["mpc"] = _ms(t1)
+        # outputs
+        t1 = time.perf_counter()
+        if cor is not None:
+            ground = polygon_exterior(cor.polygon)
+            depth = float(np.max(res.footprint_depth)) if res.footprint_depth is not None else \
+                float(np.max(footprint_violation(res.states, cor.polygon)))
+            if sel.index >= 0 and cands[sel.index].contour is not None:
+                img = cands[sel.index].contour.astype(np.float32)
+            else:
+                cr = project_polygon_to_contour(self.rig, cor.polygon)
+                img = cr.contour if cr.valid else np.full((N_POINTS, 2), np.nan, np.float32)
+        else:
+            ground = np.zeros((0, 2))
+            depth = float("nan")
+            img = np.full((N_POINTS, 2), np.nan, np.float32)
+        timings["output"] = _ms(t1)
+        timings["total"] = _ms(t0)
+        plan = Plan(res.states, res.controls, res.times, ground, img, cands, status, timings, cmd,
+                    selected=sel.index, selection=sel.mode, mpc_status=res.status, footprint_depth_m=depth,
+                    info={"solver_status": res.solver_status, "iterations": res.iterations,
+                          "sqp_iterations": res.sqp_iterations, "solve_ms": res.solve_ms,
+                          "max_slack_m": res.max_slack_m, "kept_frames": sel.kept_frames,
+                          "target_speed": target, "backend": res.backend, **res.info})
+        self._last_plan = plan
+        self._u_prev = res.controls[0].copy()
+        return plan
+
+
+_DEFAULT: CorridorPlanner | None = None
+
+
+def default_planner() -> CorridorPlanner:
+    """The module's shared planner (default rig and config, no corridor source yet)."""
+    global _DEFAULT
+    if _DEFAULT is None:
+        _DEFAULT = CorridorPlanner()
+    return _DEFAULT
+
+
+def plan(image: np.ndarray, command: str | int, *, speed: float, **kwargs) -> Plan:
+    """One-shot planning over the default planner (keeps its state between calls)."""
+    return default_planner().plan(image, command, speed=speed, **kwargs)

@@ -1,0 +1,133 @@
+"""CorridorPlanner / Plan API: inputs validated, outputs shaped and consistent."""
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import shapely
+
+from corridor_planner import CorridorPlanner, Plan, plan
+from corridor_planner.mpc import footprint_corners, to_highway_env_action
+from corridor_planner.synthetic import corridor_polygon, future_poses, path_poses
+from perception.camera import default_rig
+from perception.labels import make_label
+
+
+@pytest.fixture(scope="module")
+def rig():
+    return default_rig()
+
+
+@pytest.fixture(scope="module")
+def contours(rig):
+    out = []
+    for kind in ("straight", "left_turn", "right_turn", "lane_change_left", "straight", "left_turn"):
+        lab = make_label(rig, future_poses(kind, speed=8.0, n=40), np.zeros((0, 4, 2)),
+                         np.zeros((rig.height, rig.width), bool), 0.1)
+        assert lab.valid
+        out.append(lab.contour)
+    return np.stack(out)
+
+
+def _image(rig):
+    return np.zeros((rig.height, rig.width, 3), np.uint8)
+
+
+def test_plan_shapes_and_independent_footprint_check(rig, contours):
+    pl = CorridorPlanner(rig, corridor_source=lambda image, command: contours)
+    p = pl.plan(_image(rig), "turn_left", speed=8.0)
+    assert isinstance(p, Plan)
+    assert p.states.shape == (31, 4) and p.controls.shape == (30, 2) and p.times.shape == (31,)
+    assert p.corridor_image.shape == (50, 2) and p.corridor_ground.ndim == 2 and p.corridor_ground.shape[1] == 2
+    assert len(p.candidates) == 6 and p.candidates[p.selected].manoeuvre == "turn_left"
+    assert p.status in ("ok", "ok_soft") and p.selection == "selected"
+    for k in ("backproject", "corridor", "classify", "select", "mpc", "sample", "total"):
+        assert k in p.timings and p.timings[k] >= 0.0
+    assert np.all(np.isfinite(p.states)) and p.states[0, 3] == pytest.approx(8.0)
+    assert p.states[-1, 2] > 0.1  # turning left (ISO yaw > 0)
+    # the returned footprint inside the returned polygon, checked with shapely alone
+    poly = shapely.Polygon(p.corridor_ground)
+    corners = footprint_corners(p.states).reshape(-1, 2)
+    d = shapely.distance(shapely.points(corners), poly)
+    assert d.max() <= 0.02
+
+
+def test_plan_from_contours_and_command_ids(rig, contours):
+    pl = CorridorPlanner(rig)
+    p = pl.plan_from_contours(contours, 1, speed=8.0)  # turn_right by id
+    assert p.command == "turn_right" and p.candidates[p.selected].manoeuvre == "turn_right"
+    assert p.states[-1, 2] < -0.1
+    p2 = pl.plan_from_contours(contours[0], "follow_lane", speed=-1.0)  # one contour; reverse speed -> 0
+    assert p2.states[0, 3] == 0.0 and len(p2.candidates) == 1
+
+
+def test_nan_candidates_are_rejected_not_raised(rig, contours):
+    c = contours.copy()
+    c[1] = np.nan
+    p = CorridorPlanner(rig).plan_from_contours(c, "turn_left", speed=8.0)
+    assert not p.candidates[1].ok and p.candidates[1].reason == "nan"
+    p = CorridorPlanner(rig).plan_from_contours(np.full((3, 50, 2), np.nan), "turn_left", speed=8.0)
+    assert p.status == "fallback_brake" and p.selected == -1
+    assert np.all(np.diff(p.states[:, 3]) <= 1e-9) and np.isnan(p.corridor_image).all()
+
+
+def test_bad_inputs_raise_clear_errors(rig, contours):
+    pl = CorridorPlanner(rig, corridor_source=lambda image, command: contours)
+    img = _image(rig)
+    with pytest.raises(ValueError, match="shape"):
+        pl.plan(np.zeros((96, 128, 3), np.uint8), "turn_left", speed=5.0)
+    with pytest.raises(ValueError, match="uint8"):
+        pl.plan(img.astype(np.float32), "turn_left", speed=5.0)
+    bad = img.astype(np.float64)
+    bad[0, 0, 0] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        pl.plan(bad, "turn_left", speed=5.0)
+    with pytest.raises(ValueError, match="numpy array"):
+        pl.plan(img.tolist(), "turn_left", speed=5.0)
+    for cmd in ("fly", 6, -1, True, None, 2.5):
+        with pytest.raises(ValueError, match="command"):
+            pl.plan(img, cmd, speed=5.0)
+    for v in (float("nan"), float("inf"), "fast", 1e3):
+        with pytest.raises(ValueError, match="speed"):
+            pl.plan(img, "turn_left", speed=v)
+    with pytest.raises(ValueError, match="contours"):
+        pl.plan_from_contours(np.zeros((2, 50, 3)), "turn_left", speed=5.0)
+    with pytest.raises(ValueError, match="ego_motion"):
+        pl.plan_from_contours(contours, "turn_left", speed=5.0, ego_motion=(0.0, float("nan"), 0.0))
+
+
+def test_plan_without_a_corridor_source_says_so(rig):
+    with pytest.raises(RuntimeError, match="corridor source"):
+        CorridorPlanner(rig).plan(_image(rig), "follow_lane", speed=5.0)
+    with pytest.raises(RuntimeError, match="corridor source"):
+        plan(_image(rig), "follow_lane", speed=5.0)
+
+
+def test_highway_env_action_flips_the_steering():
+    a = to_highway_env_action(2.5, 0.2)
+    assert a[0] == pytest.approx(0.5) and a[1] == pytest.approx(-0.2 / (math.pi / 4))
+    assert np.all(np.abs(to_highway_env_action(9.0, -2.0)) <= 1.0)
+
+
+def test_state_carries_across_frames(rig, contours):
+    pl = CorridorPlanner(rig)
+    p1 = pl.plan_from_contours(contours, "turn_left", speed=8.0)
+    p2 = pl.plan_from_contours(contours, "turn_left", speed=8.0)
+    assert p2.info["sqp_iterations"] <= p1.info["sqp_iterations"]
+    pl.reset()
+    assert pl._last_plan is None
+
+
+def test_polygons_entry_point():
+    pl = CorridorPlanner()
+    poly = corridor_polygon(path_poses("straight", 30.0), 1.5)
+    p = pl.plan_from_polygons([poly, np.full((4, 2), np.nan)], "follow_lane", speed=10.0)
+    assert p.selected == 0 and not p.candidates[1].ok and p.candidates[1].reason == "bad_polygon"
+
+
+def test_corridor_planner_does_not_import_the_simulator():
+    code = ("import sys, corridor_planner; "
+            "bad = [m for m in sys.modules if m.split('.')[0] in ('highway_env', 'gymnasium', 'closed_loop')]; "
+            "assert not bad, bad")
+    subprocess.run([sys.executable, "-c", code], check=True)

@@ -1,0 +1,91 @@
+"""Back-projection of contours to ground polygons and the corridor built from them."""
+import numpy as np
+import pytest
+import shapely
+from shapely.geometry import Polygon, box
+
+from corridor_planner.backproject import BackprojectConfig, backproject_contour, project_polygon_to_contour
+from corridor_planner.corridor import build_corridor
+from corridor_planner.synthetic import future_poses
+from perception.camera import default_rig
+from perception.contour import to_normalized
+from perception.geometry import box_corners
+from perception.labels import LabelConfig, future_footprints, make_label
+
+
+@pytest.fixture(scope="module")
+def rig():
+    return default_rig()
+
+
+def _iou(a, b):
+    return a.intersection(b).area / a.union(b).area
+
+
+@pytest.mark.parametrize("poly,min_iou,near_m,tol_m", [
+    (box(4.0, -1.5, 30.0, 1.5), 0.9, 15.0, 0.15),
+    # a turn into the left camera: its far corner sits a few pixels below the horizon, where one
+    # pixel is more than a metre of range, so only the near part is compared tightly
+    (Polygon([(4, -1), (12, -1), (16, 3), (12, 6), (8, 2), (4, 2)]), 0.75, 10.0, 0.3),
+])
+def test_round_trip_ground_polygon(rig, poly, min_iou, near_m, tol_m):
+    """ground polygon -> rasterised by the rig -> canonical contour -> back-projected ~ polygon."""
+    cr = project_polygon_to_contour(rig, poly)
+    assert cr.valid
+    g = backproject_contour(rig, cr.contour, BackprojectConfig(blind_zone=False))
+    assert g.ok, g.reason
+    assert _iou(g.visible, poly) > min_iou
+    near = box(0, -20, near_m, 20)
+    d = shapely.hausdorff_distance(g.visible.intersection(near), poly.intersection(near))
+    assert d < tol_m, d
+
+
+def test_contour_points_round_trip_exactly(rig):
+    """Contour vertices that lie on the ground come back where they were projected from."""
+    pts = np.array([[5.0, -1.0], [12.0, -1.2], [20.0, 0.5], [12.0, 1.8], [5.0, 1.0]])
+    px, ok = rig.project(pts)
+    assert ok.all()
+    back, valid = rig.backproject(px, max_range=60.0)
+    assert valid.all() and np.abs(back - pts).max() < 1e-9
+
+
+@pytest.mark.parametrize("kind", ["straight", "left_turn", "lane_change_left"])
+def test_label_corridor_contains_the_future_footprints(rig, kind):
+    fut = future_poses(kind, speed=8.0, dt=0.1, n=40)
+    lab = make_label(rig, fut, np.zeros((0, 4, 2)), np.zeros((rig.height, rig.width), bool), 0.1)
+    assert lab.valid
+    g = backproject_contour(rig, lab.contour)
+    assert g.ok, g.reason
+    # the ego's own footprint is in the (blind-zone completed) polygon
+    assert g.polygon.buffer(1e-6).covers(box(-2.5, -1.0, 2.5, 1.0))
+    fps = future_footprints(fut, LabelConfig(), 0.1)
+    cen = fps.mean(1)
+    near = fps[np.linalg.norm(cen, axis=1) < 15.0].reshape(-1, 2)
+    d = shapely.distance(shapely.points(near), g.polygon)
+    assert d.max() < 0.12, d.max()
+    cor = build_corridor(g.polygon)
+    assert cor.ok and cor.usable_length > 10.0
+
+
+def test_points_above_the_horizon_are_clipped(rig):
+    H, W = rig.height, rig.width
+    # a trapezoid reaching the top row (above the horizon) of the front camera
+    px = np.array([[170.0, 95.0], [214.0, 95.0], [200.0, 0.0], [184.0, 0.0]])
+    g = backproject_contour(rig, to_normalized(px, H, W), BackprojectConfig(max_range_m=50.0, blind_zone=False))
+    assert g.ok and g.clipped_fraction > 0
+    far = np.hypot(*np.asarray(g.visible.exterior.coords).T).max()
+    assert 45.0 < far <= 50.5
+
+
+def test_unusable_contours_have_reasons(rig):
+    H, W = rig.height, rig.width
+    c = np.zeros((50, 2))
+    assert backproject_contour(rig, np.full((50, 2), np.nan)).reason == "nan"
+    assert backproject_contour(rig, c).reason == "degenerate"
+    assert backproject_contour(rig, np.zeros((50, 3))).reason == "bad_shape"
+    sky = to_normalized(np.array([[100.0, 2.0], [300.0, 2.0], [300.0, 20.0], [100.0, 20.0]]), H, W)
+    assert backproject_contour(rig, sky).reason == "above_horizon"
+    tiny = to_normalized(np.array([[190.0, 90.0], [192.0, 90.0], [192.0, 92.0]]), H, W)
+    assert backproject_contour(rig, tiny).reason == "too_small_image"
+    for r in (backproject_contour(rig, sky), backproject_contour(rig, tiny)):
+        assert not r.ok and r.polygon is None

@@ -1,0 +1,107 @@
+"""Manoeuvre classification of corridors and the mode selector."""
+import numpy as np
+import pytest
+
+from corridor_planner.corridor import build_corridor
+from corridor_planner.modes import CandidateView, ModeSelector, SelectorConfig, classify_manoeuvre
+from corridor_planner.synthetic import corridor_polygon, path_poses
+from perception.commands import INTERSECTION_COMMANDS, MULTILANE_COMMANDS
+
+
+def _centre(kind, **kw):
+    return path_poses(kind, 50.0, **kw)[:, :2]
+
+
+@pytest.mark.parametrize("kind,expected", [
+    ("left_turn", "turn_left"), ("right_turn", "turn_right"),
+    ("lane_change_left", "change_lane_left"), ("lane_change_right", "change_lane_right"),
+])
+def test_manoeuvres_of_synthetic_centre_lines(kind, expected):
+    m = classify_manoeuvre(_centre(kind))
+    assert m.command == expected and expected in m.compatible
+    if "turn" in kind:
+        assert abs(abs(m.heading_change_deg) - 90.0) < 5.0
+    else:
+        assert abs(abs(m.lateral_offset_m) - 4.0) < 0.5 and abs(m.heading_change_deg) < 5.0
+
+
+def test_straight_and_gentle_curves_follow_the_lane():
+    m = classify_manoeuvre(_centre("straight"))
+    assert m.command == "follow_lane" and {"go_straight", "follow_lane"} <= set(m.compatible)
+    assert not any(c.startswith("change_lane") or c.startswith("turn") for c in m.compatible)
+    m = classify_manoeuvre(_centre("curve_left"))  # a road bending 19 deg over 50 m
+    assert m.command == "follow_lane" and "follow_lane" in m.compatible
+    assert not any(c.startswith("change_lane") for c in m.compatible)
+    assert classify_manoeuvre(_centre("straight"), "intersection").command == "go_straight"
+
+
+def test_context_restricts_labels():
+    for kind in ("left_turn", "lane_change_right", "straight"):
+        assert classify_manoeuvre(_centre(kind), "intersection").command in INTERSECTION_COMMANDS
+        assert classify_manoeuvre(_centre(kind), "multi_lane").command in MULTILANE_COMMANDS
+    with pytest.raises(ValueError, match="context"):
+        classify_manoeuvre(_centre("straight"), "roundabout")
+
+
+def test_short_or_empty_centre_lines_are_unknown():
+    m = classify_manoeuvre(np.array([[0.0, 0.0], [2.0, 0.0]]))
+    assert len(m.compatible) == 6
+    assert classify_manoeuvre(np.zeros((0, 2))).length_m == 0.0
+
+
+@pytest.fixture(scope="module")
+def corridors():
+    out = {k: build_corridor(corridor_polygon(path_poses(k, 45.0), 1.5))
+           for k in ("straight", "left_turn", "right_turn", "lane_change_left")}
+    return out
+
+
+def _views(cors):
+    return [CandidateView(c, classify_manoeuvre(c.centre[c.s >= 0]), True) for c in cors]
+
+
+def test_selector_picks_the_commanded_corridor(corridors):
+    cands = [corridors["straight"], corridors["left_turn"], corridors["right_turn"], corridors["lane_change_left"]]
+    for cmd, want in [("turn_left", 1), ("turn_right", 2), ("go_straight", 0), ("follow_lane", 0),
+                      ("change_lane_left", 3), (0, 1)]:
+        sel = ModeSelector().select(_views(cands), cmd)
+        assert sel.mode == "selected" and sel.index == want, (cmd, sel.index, sel.scores)
+    # a turn the command forbids is rejected with a reason
+    sel = ModeSelector().select(_views(cands), "turn_left")
+    assert sel.reasons[2].startswith("manoeuvre_") and np.isnan(sel.scores[2])
+
+
+def test_selector_hysteresis_keeps_the_previous_corridor():
+    def straight(L):
+        return build_corridor(corridor_polygon(path_poses("straight", L), 1.5))
+
+    def shifted(L):  # a slight drift to the left (still lane following), ~1 m from the straight one
+        return build_corridor(corridor_polygon(path_poses("lane_change_left", L, lane_width_m=1.4,
+                                                          change_length_m=8.0), 1.5))
+
+    s = ModeSelector(SelectorConfig(w_stay=0.5))
+    first = s.select(_views([straight(30.0), shifted(34.0)]), "follow_lane")
+    assert first.index == 1  # longer
+    # next frame the straight one is a little longer: the previous choice stays
+    second = s.select(_views([straight(34.0), shifted(30.0)]), "follow_lane", motion=(0.0, 0.0, 0.0))
+    assert second.index == 1
+    # without memory it would switch
+    assert ModeSelector().select(_views([straight(34.0), shifted(30.0)]), "follow_lane").index == 0
+    # a much better candidate still wins
+    third = s.select(_views([straight(45.0), shifted(8.0)]), "follow_lane", motion=(0.0, 0.0, 0.0))
+    assert third.index == 0
+
+
+def test_selector_falls_back_to_keep_then_brake(corridors):
+    s = ModeSelector(SelectorConfig(keep_max_frames=2))
+    assert s.select(_views([corridors["left_turn"]]), "turn_left").mode == "selected"
+    for k in (1, 2):
+        sel = s.select(_views([corridors["right_turn"]]), "turn_left", motion=(1.0, 0.0, 0.0))
+        assert sel.mode == "fallback_keep" and sel.index == -1 and sel.kept_frames == k
+        assert sel.corridor is not None and sel.corridor.ok
+    sel = s.select(_views([corridors["right_turn"]]), "turn_left", motion=(1.0, 0.0, 0.0))
+    assert sel.mode == "fallback_brake" and sel.corridor is None
+    # unusable candidates only, no history: brake
+    bad = CandidateView(None, None, False, "nan")
+    sel = ModeSelector().select([bad], "follow_lane")
+    assert sel.mode == "fallback_brake" and sel.reasons == ["nan"]

@@ -1,0 +1,180 @@
+"""The MPC's QP: cvxpy/Clarabel agreement, linearisation, constraints, infeasibility, warm starts."""
+import math
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+from corridor_planner.corridor import build_corridor
+from corridor_planner.mpc import (MPC, MPCConfig, OsqpMPC, bicycle_step, braking_trajectory, initial_guess,
+                                  linearize, rollout, stage_data, stop_line)
+from corridor_planner.synthetic import corridor_polygon, path_poses
+
+
+@pytest.fixture(scope="module")
+def turn_corridor():
+    return build_corridor(corridor_polygon(path_poses("left_turn", 50.0), 1.5))
+
+
+@pytest.fixture(scope="module")
+def straight_corridor():
+    return build_corridor(corridor_polygon(path_poses("straight", 50.0), 1.5))
+
+
+def _qp_at_guess(cor, cfg, v0=8.0, u_prev=(0.0, 0.0), hard=None):
+    """The step-form QP of the first SQP iteration from the cold guess."""
+    x0 = np.array([0.0, 0.0, 0.0, v0])
+    up = np.asarray(u_prev, dtype=float)
+    stop = stop_line(cor, v0, up[0], cfg)
+    X, U = initial_guess(x0, cor, cfg, v0, stop)
+    sd = stage_data(cor, X, cfg, v0, None, stop)
+    impl = OsqpMPC(cfg)
+    qd, _, _ = impl.build(x0, up, X, U, sd, cfg.hard_stages if hard is None else hard)
+    return impl, qd, (x0, up, X, U, sd)
+
+
+def _solve_cvxpy(qd):
+    import cvxpy as cp
+
+    P = qd.P + sp.triu(qd.P, 1).T
+    z = cp.Variable(qd.P.shape[0])
+    lo_f, up_f = np.isfinite(qd.l), np.isfinite(qd.u)
+    eq = lo_f & up_f & (np.abs(qd.u - qd.l) < 1e-12)
+    ineq_l = lo_f & ~eq
+    ineq_u = up_f & ~eq
+    A = qd.A.tocsr()
+    cons = [A[eq] @ z == qd.l[eq], A[ineq_l] @ z >= qd.l[ineq_l], A[ineq_u] @ z <= qd.u[ineq_u]]
+    prob = cp.Problem(cp.Minimize(0.5 * cp.quad_form(z, cp.psd_wrap(P)) + qd.q @ z), cons)
+    prob.solve(solver=cp.CLARABEL, tol_gap_abs=1e-10, tol_gap_rel=1e-10, tol_feas=1e-10)
+    assert prob.status == "optimal", prob.status
+    return z.value, prob.value
+
+
+@pytest.mark.parametrize("which", ["turn", "straight"])
+def test_osqp_matches_clarabel(which, turn_corridor, straight_corridor):
+    import osqp
+
+    cor = turn_corridor if which == "turn" else straight_corridor
+    cfg = MPCConfig()
+    impl, qd, _ = _qp_at_guess(cor, cfg)
+    s = osqp.OSQP()
+    s.setup(qd.P, qd.q, qd.A, qd.l, qd.u, eps_abs=1e-9, eps_rel=1e-9, max_iter=200000, polishing=True, verbose=False)
+    res = s.solve(raise_error=False)
+    assert res.info.status_val == 1, res.info.status
+    z_ref, obj_ref = _solve_cvxpy(qd)
+    # objectives of the step QP plus its constant (the absolute objective at z_bar + dz)
+    o_osqp, o_ref = res.info.obj_val + qd.const, obj_ref + qd.const
+    assert abs(o_osqp - o_ref) <= 1e-5 * max(1.0, abs(o_ref))
+    off = impl.qp.off_u
+    u_osqp = (qd.z_bar + res.x)[off:off + 2]
+    u_ref = (qd.z_bar + z_ref)[off:off + 2]
+    assert np.abs(u_osqp - u_ref).max() <= 1e-3
+
+
+def test_linearisation_matches_finite_differences():
+    rng = np.random.default_rng(3)
+    x = rng.normal(size=(8, 4)) * [5, 5, 0.7, 4] + [0, 0, 0, 9]
+    u = rng.uniform([-5, -0.7], [5, 0.7], (8, 2))
+    A, B, c = linearize(x, u, 0.1)
+    h = 1e-6
+    for i in range(4):
+        d = np.zeros(4)
+        d[i] = h
+        num = (bicycle_step(x + d, u, 0.1) - bicycle_step(x - d, u, 0.1)) / (2 * h)
+        assert np.abs(A[:, :, i] - num).max() < 1e-6
+    for i in range(2):
+        d = np.zeros(2)
+        d[i] = h
+        num = (bicycle_step(x, u + d, 0.1) - bicycle_step(x, u - d, 0.1)) / (2 * h)
+        assert np.abs(B[:, :, i] - num).max() < 1e-6
+    # the affine model is exact at the linearisation point
+    lin = np.einsum("kij,kj->ki", A, x) + np.einsum("kij,kj->ki", B, u) + c
+    assert np.abs(lin - bicycle_step(x, u, 0.1)).max() < 1e-12
+
+
+def test_model_sign_convention():
+    """ISO frame: delta > 0 turns left (yaw grows, y grows)."""
+    X = rollout(np.array([0.0, 0.0, 0.0, 10.0]), np.tile([0.0, 0.2], (20, 1)), 0.1)
+    assert X[-1, 2] > 0.3 and X[-1, 1] > 1.0
+    # kinematic bicycle of DESIGN.md: yaw rate = v sin(beta) / (L / 2)
+    beta = math.atan(0.5 * math.tan(0.2))
+    assert X[1, 2] == pytest.approx(10.0 * math.sin(beta) / 2.5 * 0.1, rel=1e-9)
+
+
+def test_every_constraint_holds_at_the_solution(turn_corridor):
+    cfg = MPCConfig()
+    mpc = MPC(cfg)
+    res = mpc.solve(turn_corridor, 8.0, 8.0, u_prev=(0.0, 0.0))
+    assert res.ok and res.status in ("ok", "ok_soft")
+    qd = mpc.impl.last_qp
+    # the last QP's solution satisfies its rows (OSQP tolerance)
+    z = mpc.impl._prob.solve(raise_error=False).x
+    Az = qd.A @ z
+    tol = 5e-3
+    assert np.all(Az >= qd.l - tol) and np.all(Az <= qd.u + tol)
+    U, X = res.controls, res.states
+    assert np.all(U[:, 0] >= cfg.a_min - 1e-9) and np.all(U[:, 0] <= cfg.a_max + 1e-9)
+    assert np.all(np.abs(U[:, 1]) <= cfg.delta_max + 1e-9)
+    du = np.diff(np.vstack([[0.0, 0.0], U]), axis=0)
+    assert np.all(np.abs(du[:, 0]) <= cfg.jerk_max * cfg.dt + tol)
+    assert np.all(np.abs(du[:, 1]) <= cfg.delta_rate_max * cfg.dt + tol)
+    assert np.all(X[:, 3] >= -tol) and np.all(X[:, 3] <= cfg.v_max + tol)
+    # returned states are the nonlinear rollout of the returned controls
+    assert np.abs(rollout(X[0], U, cfg.dt) - X).max() < 1e-9
+    # the true footprint stays in the corridor
+    assert res.max_violation_m <= 0.01
+
+
+def test_infeasible_qp_is_detected(turn_corridor):
+    import osqp
+
+    cfg = MPCConfig(hard_stages=30)
+    impl, _, (x0, up, X, U, sd) = _qp_at_guess(turn_corridor, cfg)
+    # an impossible corridor for the hard stages: lower bound above upper bound
+    sd.pt_lo_hard = sd.pt_lo_hard * 0 + 0.5
+    sd.pt_hi_hard = sd.pt_hi_hard * 0 + 0.4
+    qd, _, _ = impl.build(x0, up, X, U, sd, 30)
+    s = osqp.OSQP()
+    s.setup(qd.P, qd.q, qd.A, qd.l, qd.u, eps_abs=1e-4, eps_rel=1e-4, max_iter=20000, verbose=False)
+    res = s.solve(raise_error=False)
+    assert res.info.status_val in (3, 4), res.info.status  # primal infeasible
+    # the MPC reports an infeasible solve as a braking trajectory, never an exception
+    impl2 = MPC(cfg)
+    impl2.impl.solve_qp = lambda *a, **k: (None, res)  # every QP infeasible
+    out = impl2.solve(turn_corridor, 8.0, 8.0)
+    assert not out.ok and out.status.startswith("braking:infeasible")
+    assert out.states.shape == (31, 4) and out.controls.shape == (30, 2)
+    assert out.controls[-1, 0] == pytest.approx(cfg.a_min) or out.states[-1, 3] == 0.0
+    assert np.all(np.diff(out.states[:, 3]) <= 1e-9)
+
+
+def test_solver_errors_become_braking(turn_corridor):
+    mpc = MPC()
+
+    def boom(*a, **k):
+        raise RuntimeError("solver exploded")
+
+    mpc.impl.solve_qp = boom
+    out = mpc.solve(turn_corridor, 12.0, 12.0)
+    assert out.status.startswith("braking:error") and not out.ok
+    X, U = braking_trajectory(np.array([0, 0, 0, 12.0]), np.zeros(2), MPCConfig())
+    assert np.allclose(out.states, X)
+
+
+def test_warm_start_cuts_iterations(turn_corridor):
+    def run(warm):
+        mpc = MPC(MPCConfig(), warm_start=warm)
+        cor = turn_corridor
+        r = mpc.solve(cor, 8.0, 8.0)
+        its = []
+        for _ in range(8):  # receding horizon: the corridor seen from where the plan goes
+            m = tuple(float(np.interp(0.1, r.times, r.states[:, i])) for i in range(3))
+            v = float(np.interp(0.1, r.times, r.states[:, 3]))
+            cor = cor.transformed(*m)
+            g = mpc.shifted_guess(m, 0.1)
+            r = mpc.solve(cor, v, 8.0, u_prev=r.controls[0], guess=g)
+            its.append(r.iterations)
+        return np.mean(its)
+
+    warm, cold = run(True), run(False)
+    assert warm < 0.85 * cold, (warm, cold)
