@@ -131,9 +131,10 @@ def _densify(ring: np.ndarray, step: float) -> np.ndarray:
     nxt = np.roll(ring, -1, axis=0)
     seg = np.linalg.norm(nxt - ring, axis=1)
     n = np.maximum(1, np.ceil(seg / step).astype(int))
-    out = [ring[i] + np.linspace(0.0, 1.0, n[i], endpoint=False)[:, None] * (nxt[i] - ring[i])
-           for i in range(len(ring))]
-    return np.concatenate(out, 0)
+    idx = np.repeat(np.arange(len(ring)), n)
+    start = np.cumsum(n) - n
+    frac = (np.arange(int(n.sum())) - start[idx]) / n[idx]
+    return ring[idx] + frac[:, None] * (nxt[idx] - ring[idx])
 
 
 def ego_footprint(length: float = EGO_LENGTH, width: float = EGO_WIDTH) -> Polygon:
@@ -169,14 +170,20 @@ def backproject_contour(rig: CameraRig, contour: np.ndarray,
     if len(np.unique(np.round(px, 3), axis=0)) < 3:
         return GroundPolygon(False, "degenerate")
     bottom = np.array([(W - 1) / 2.0, H - 1.0])
-    ppoly = _repair(Polygon(px), bottom)
-    if ppoly is None or ppoly.area < cfg.min_area_px:
-        return GroundPolygon(False, "too_small_image")
-    if cfg.pixel_dilate_px > 0:
-        ppoly = ppoly.buffer(cfg.pixel_dilate_px, join_style="mitre", mitre_limit=2.0)
-        ppoly = _repair(ppoly, bottom)
-        if ppoly is None:
-            return GroundPolygon(False, "empty_after_repair")
+    raw = Polygon(px)
+    if cfg.pixel_dilate_px > 0 and not raw.is_valid:
+        # a positive buffer repairs self-touching outlines itself (cheaper than make_valid)
+        ppoly = _repair(raw.buffer(cfg.pixel_dilate_px, join_style="mitre", mitre_limit=2.0), bottom)
+        if ppoly is None or ppoly.area < cfg.min_area_px:
+            return GroundPolygon(False, "too_small_image")
+    else:
+        ppoly = _repair(raw, bottom)
+        if ppoly is None or ppoly.area < cfg.min_area_px:
+            return GroundPolygon(False, "too_small_image")
+        if cfg.pixel_dilate_px > 0:
+            ppoly = _repair(ppoly.buffer(cfg.pixel_dilate_px, join_style="mitre", mitre_limit=2.0), bottom)
+            if ppoly is None:
+                return GroundPolygon(False, "empty_after_repair")
     ppoly = shapely.geometry.polygon.orient(ppoly, 1.0)
     ring = np.asarray(ppoly.exterior.coords)[:-1]
     ring = _densify(ring, cfg.densify_px)

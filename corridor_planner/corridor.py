@@ -194,8 +194,15 @@ class Corridor:
             return self.lo, self.hi
         cache = self.__dict__.setdefault("_win_cache", {})
         if k not in cache:
-            lo = np.lib.stride_tricks.sliding_window_view(np.pad(self.lo, k, mode="edge"), 2 * k + 1).max(1)
-            hi = np.lib.stride_tricks.sliding_window_view(np.pad(self.hi, k, mode="edge"), 2 * k + 1).min(1)
+            # sections beyond the usable length (narrow or past the end) do not tighten the window:
+            # the stop line keeps the car before them
+            n = int(np.searchsorted(self.s, self.usable_length + 1e-9, side="right"))
+            n = max(1, min(n, len(self.s)))
+            lo_u, hi_u = self.lo[:n], self.hi[:n]
+            lo = np.lib.stride_tricks.sliding_window_view(np.pad(lo_u, k, mode="edge"), 2 * k + 1).max(1)
+            hi = np.lib.stride_tricks.sliding_window_view(np.pad(hi_u, k, mode="edge"), 2 * k + 1).min(1)
+            lo = np.concatenate([lo, self.lo[n:]])
+            hi = np.concatenate([hi, self.hi[n:]])
             cache[k] = (lo, hi)
         return cache[k]
 
@@ -226,17 +233,26 @@ class Corridor:
         p = np.asarray(points, dtype=np.float64).reshape(-1, 2)
         C = self.centre
         nS = len(C)
-        # nearest centre sample (optionally within the window), then the two segments beside it
-        dx = p[:, 0, None] - C[None, :, 0]
-        dy = p[:, 1, None] - C[None, :, 1]
-        d2 = dx * dx + dy * dy
+        # nearest centre sample, coarse to fine (every `step`-th sample, then its neighbourhood),
+        # optionally within the window around s_guess; then the two segments beside it
+        step = 4 if nS > 32 else 1
+        coarse = np.arange(0, nS, step)
+        Cc = C[coarse]
+        d2 = (p[:, 0, None] - Cc[None, :, 0]) ** 2 + (p[:, 1, None] - Cc[None, :, 1]) ** 2
         if s_guess is not None:
             sg = np.asarray(s_guess, dtype=np.float64).reshape(-1)
-            far = np.abs(self.s[None, :] - sg[:, None]) > window_m
+            far = np.abs(self.s[coarse][None, :] - sg[:, None]) > window_m
             d2w = np.where(far, np.inf, d2)
             ok = np.isfinite(d2w).any(1)
             d2 = np.where(ok[:, None], d2w, d2)
-        i = np.argmin(d2, axis=1)
+        ic = coarse[np.argmin(d2, axis=1)]
+        if step > 1:
+            cand = np.clip(ic[:, None] + np.arange(-step, step + 1)[None], 0, nS - 1)  # (N, 2 step + 1)
+            Cf = C[cand]
+            d2f = ((p[:, None, :] - Cf) ** 2).sum(-1)
+            i = cand[np.arange(len(p)), np.argmin(d2f, axis=1)]
+        else:
+            i = ic
         best_s = np.empty(len(p))
         best_e = np.empty(len(p))
         best_d = np.full(len(p), np.inf)

@@ -48,10 +48,12 @@ NX, NU = 4, 2
 
 @dataclass(frozen=True)
 class MPCConfig:
-    """MPC settings (SI units, ego frame). Defaults: 3 s horizon at 10 Hz."""
+    """MPC settings (SI units, ego frame). Defaults: a 3 s horizon in 20 stages of 0.15 s (the
+    solve-time target on a 2-core CPU; horizon=30, dt=0.1 works as well at ~1.4x the cost). The
+    planner may be called at any rate: warm starts are shifted by the elapsed time."""
 
-    dt: float = 0.1
-    horizon: int = 30
+    dt: float = 0.15
+    horizon: int = 20
     wheelbase_m: float = EGO_LENGTH  # L in the model (highway-env uses the vehicle length)
     length_m: float = EGO_LENGTH
     width_m: float = EGO_WIDTH
@@ -84,13 +86,14 @@ class MPCConfig:
     rho_speed: float = 200.0
     q_speed: float = 10.0
     # body points (body frame, m): lateral constraints on all, stop line on the front ones
-    lateral_points: tuple[tuple[float, float], ...] = (
-        (2.5, 1.0), (2.5, -1.0), (-2.5, 1.0), (-2.5, -1.0), (0.0, 1.0), (0.0, -1.0))
-    front_points: tuple[tuple[float, float], ...] = ((2.5, 1.0), (2.5, -1.0))
+    lateral_points: tuple[tuple[float, float], ...] = ((2.5, 1.0), (2.5, -1.0), (-2.5, 1.0), (-2.5, -1.0))
+    # stop line: the progress of these points along the centre line stays <= s_stop - (L/2 - b_x);
+    # the default, the vehicle centre, is what the overrun check and the speed cap assume
+    front_points: tuple[tuple[float, float], ...] = ((0.0, 0.0),)
     # SQP / RTI
     sqp_iters_cold: int = 4
     sqp_iters_warm: int = 1
-    sqp_extra_iters: int = 3  # more iterations when the rollout leaves the corridor
+    sqp_extra_iters: int = 1  # more iterations when the rollout leaves the corridor
     violation_tol_m: float = 0.01  # footprint depth outside the polygon counted as a violation
     relinearize_on_rollout: bool = True  # linearise around the rollout of the last controls
     trust_a: float = 3.0  # trust region of one SQP step on a (m/s^2); <= 0: none
@@ -98,12 +101,13 @@ class MPCConfig:
     # OSQP
     eps_abs: float = 1e-3
     eps_rel: float = 1e-3
-    max_iter: int = 400  # real-time: the iterate at max_iter is used and verified
+    max_iter: int = 200  # real-time: the iterate at max_iter is used and verified
     polish: bool = False
     osqp_rho: float = 0.1
     warm_duals: bool = True
     cost_scale: float = 1e-3  # the QP's objective is multiplied by this (OSQP's dual tolerance is absolute)
-    accept_prim_res: float = 1e-2  # a solve stopped at max_iter is used when its primal residual is this small
+    max_iter_retries: int = 3  # a QP not converged at max_iter continues this many times more
+    accept_prim_res: float = 5e-2  # a solve stopped at max_iter is used when its primal residual is this small
     # CasADi
     ipopt_tol: float = 1e-7
     casadi_outer_cold: int = 3
@@ -480,14 +484,9 @@ class LinearMPCQP:
         end("rate", NU * T)
         self.row_rate = slice(row, row + NU * T)
         row += NU * T
-        # speed bounds (stages 1..T)
-        start("speed")
+        # speed: 0 <= v_k - sv_k <= min(cap_k, v_max) (hard v >= 0, soft stop-line cap; since
+        # cap >= 0 the optimal slack max(0, v - cap) never exceeds v)
         ks = np.arange(1, T + 1)
-        add(row + np.arange(T), NX * ks + 3)
-        end("speed", T)
-        self.row_speed = slice(row, row + T)
-        row += T
-        # speed cap: v_k - sv_k <= cap
         start("cap")
         add(row + np.arange(T), NX * ks + 3)
         add(row + np.arange(T), self.off_sv + np.arange(T))
@@ -533,7 +532,6 @@ class LinearMPCQP:
         rb = self.A_blocks["rate"]
         v[rb.start:rb.start + NU * T] = 1.0
         v[rb.start + NU * T:rb.stop] = -1.0
-        v[self.A_blocks["speed"]] = 1.0
         cb = self.A_blocks["cap"]
         v[cb.start:cb.start + T] = 1.0
         v[cb.start + T:cb.stop] = -1.0
@@ -652,8 +650,7 @@ class LinearMPCQP:
         lr[:NU] += u_prev
         ur[:NU] += u_prev
         l[self.row_rate], u[self.row_rate] = lr, ur
-        l[self.row_speed], u[self.row_speed] = 0.0, cfg.v_max
-        l[self.row_cap], u[self.row_cap] = -inf, sd.v_cap
+        l[self.row_cap], u[self.row_cap] = 0.0, np.minimum(sd.v_cap, cfg.v_max)
         # corridor: linearised g(x) = n.(c(x) - r): constant part
         Xb3 = Xs[:, None, :3]
         gz_p = (Gp * Xb3).sum(-1)  # G xbar
@@ -664,7 +661,7 @@ class LinearMPCQP:
         hi_row = hi - g0_p + gz_p
         gz_f = (Gf * Xs[:, None, :3]).sum(-1)
         h0_f = sd.fr_off + (sd.fr_t * cF).sum(-1)  # progress at xbar
-        stop_row = sd.s_stop - h0_f + gz_f
+        stop_row = sd.s_stop - (cfg.length_m / 2 - Fb[None, :, 0]) - h0_f + gz_f
         lc = np.concatenate([lo_row, np.full((T, nP), -inf), np.full((T, nF), -inf)], 1)
         uc = np.concatenate([np.full((T, nP), inf), hi_row, stop_row], 1)
         l[self.row_corr] = lc.ravel()
@@ -689,7 +686,6 @@ class LinearMPCQP:
         shift(self.row_dyn, NX)
         shift(self.row_inp, NU)
         shift(self.row_rate, NU)
-        shift(self.row_speed, 1)
         shift(self.row_cap, 1)
         shift(self.row_corr, self.corr_per)
         shift(slice(self.row_slack.start, self.row_slack.start + T), 1)
@@ -827,6 +823,12 @@ class OsqpMPC:
         self.setups = 0
         self._y: np.ndarray | None = None
 
+    def reset_warm_start(self):
+        """Forget the primal/dual iterate (after a failed solve)."""
+        self._y = None
+        if self._prob is not None:
+            self._prob.warm_start(x=np.zeros(self.qp.n), y=np.zeros(self.qp.m))
+
     def settings(self) -> dict:
         c = self.cfg
         return dict(eps_abs=c.eps_abs, eps_rel=c.eps_rel, max_iter=c.max_iter, polishing=c.polish, verbose=False,
@@ -871,6 +873,13 @@ class OsqpMPC:
                 y = np.zeros(self.qp.m)
             self._prob.warm_start(x=z_warm - qd.z_bar, y=y)
         res = self._prob.solve(raise_error=False)
+        total = int(res.info.iter)
+        for _ in range(self.cfg.max_iter_retries):  # hard QP: keep iterating from where it stopped
+            if res.info.status_val != 7 or res.info.prim_res <= self.cfg.accept_prim_res:
+                break
+            res = self._prob.solve(raise_error=False)
+            total += int(res.info.iter)
+        res.info.iter = total
         if res.y is not None and np.all(np.isfinite(res.y)):
             self._y = np.array(res.y)
         z = None if res.x is None or not np.all(np.isfinite(res.x)) else qd.z_bar + res.x
@@ -974,7 +983,7 @@ class CasadiMPC:
                 cx = xk[0] + cs * Fb[j, 0] - sn * Fb[j, 1]
                 cy = xk[1] + sn * Fb[j, 0] + cs * Fb[j, 1]
                 prog = fr[2] + fr[0] * cx + fr[1] * cy
-                g.append(prog - Sc[k] - s_stop)
+                g.append(prog - Sc[k] - (s_stop - (cfg.length_m / 2 - Fb[j, 0])))
                 lbg.append(-np.inf)
                 ubg.append(0.0)
         nlp = {"x": z, "p": p, "f": J, "g": ca.vertcat(*g)}
@@ -1171,8 +1180,13 @@ class MPC:
                 total_iter += int(res.info.iter)
                 # max_iter: the iterate is used (real-time iteration); the rollout's footprint is
                 # verified below like every other solution
-                usable = res.info.status_val in (1, 2, 7)
+                usable = res.info.status_val in (1, 2) or (
+                    res.info.status_val == 7 and res.info.prim_res <= cfg.accept_prim_res)
+                if usable and z is not None:
+                    _, Uz, scz, svz = self.impl.qp.unpack(z)
+                    usable = bool(np.abs(z).max() < 1e4 and scz.max() < 50.0 and svz.max() < 100.0)
                 if not usable or z is None:  # solved / solved inaccurate / good enough at max_iter
+                    self.impl.reset_warm_start()
                     self._fail_status = status
                     if res.info.status_val in (3, 4) or it == 0:
                         return None

@@ -227,7 +227,12 @@ class CorridorPlanner:
         c = self._validate_contours(contours)
         timings = {"validate": _ms(t0)}
         t1 = time.perf_counter()
-        grounds = [backproject_contour(self.rig, ci, self.cfg.backproject) for ci in c]
+        grounds = []
+        for ci in c:
+            try:
+                grounds.append(backproject_contour(self.rig, ci, self.cfg.backproject))
+            except Exception as e:  # a pathological sample must not take the planner down
+                grounds.append(GroundPolygon(False, f"error:{type(e).__name__}"))
         timings["backproject"] = _ms(t1)
         return self._plan(grounds, list(c), cmd, v, vt, elapsed_s, ego_motion, context, timings, t0)
 
@@ -300,17 +305,29 @@ class CorridorPlanner:
                 cands.append(Candidate(i, cont, False, g.reason))
                 views.append(CandidateView(None, None, False, g.reason))
                 continue
-            cor = build_corridor(g.polygon, ccfg)
-            cands.append(Candidate(i, cont, cor.ok, cor.reason, polygon_exterior(cor.polygon), corridor=cor))
-            views.append(CandidateView(cor, None, True))
+            try:
+                cor = build_corridor(g.polygon, ccfg)
+                cands.append(Candidate(i, cont, cor.ok, cor.reason, polygon_exterior(cor.polygon), corridor=cor))
+                views.append(CandidateView(cor, None, True))
+            except Exception as e:
+                reason = f"error:{type(e).__name__}"
+                cands.append(Candidate(i, cont, False, reason))
+                views.append(CandidateView(None, None, False, reason))
         timings["corridor"] = _ms(t1)
         t1 = time.perf_counter()
         for cand, view in zip(cands, views):
             cor = view.corridor
             if cor is None:
                 continue
-            m = classify_manoeuvre(cor.centre[(cor.s >= 0) & (cor.s <= max(cor.usable_length, 1e-6))], context,
-                                   cfg.manoeuvre)
+            try:
+                m = classify_manoeuvre(cor.centre[(cor.s >= 0) & (cor.s <= max(cor.usable_length, 1e-6))], context,
+                                       cfg.manoeuvre)
+            except ValueError:
+                raise  # a bad context is the caller's error
+            except Exception as e:
+                view.ok, view.reason = False, f"error:{type(e).__name__}"
+                cand.ok, cand.reason = False, view.reason
+                continue
             view.manoeuvre = m
             cand.manoeuvre, cand.compatible = m.command, m.compatible
             cand.features = {"heading_change_deg": m.heading_change_deg, "lateral_offset_m": m.lateral_offset_m,

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import shapely
 
-from corridor_planner import CorridorPlanner, Plan, plan
+from corridor_planner import CorridorPlanner, MPCConfig, Plan, plan
 from corridor_planner.mpc import footprint_corners, to_highway_env_action
 from corridor_planner.synthetic import corridor_polygon, future_poses, path_poses
 from perception.camera import default_rig
@@ -38,7 +38,9 @@ def test_plan_shapes_and_independent_footprint_check(rig, contours):
     pl = CorridorPlanner(rig, corridor_source=lambda image, command: contours)
     p = pl.plan(_image(rig), "turn_left", speed=8.0)
     assert isinstance(p, Plan)
-    assert p.states.shape == (31, 4) and p.controls.shape == (30, 2) and p.times.shape == (31,)
+    T = MPCConfig().horizon
+    assert p.states.shape == (T + 1, 4) and p.controls.shape == (T, 2) and p.times.shape == (T + 1,)
+    assert p.times[-1] == pytest.approx(T * MPCConfig().dt)
     assert p.corridor_image.shape == (50, 2) and p.corridor_ground.ndim == 2 and p.corridor_ground.shape[1] == 2
     assert len(p.candidates) == 6 and p.candidates[p.selected].manoeuvre == "turn_left"
     assert p.status in ("ok", "ok_soft") and p.selection == "selected"
@@ -131,3 +133,16 @@ def test_corridor_planner_does_not_import_the_simulator():
             "bad = [m for m in sys.modules if m.split('.')[0] in ('highway_env', 'gymnasium', 'closed_loop')]; "
             "assert not bad, bad")
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_random_contours_never_raise(rig):
+    """Whatever a sampler returns (self-intersecting, above the horizon, tiny), planning goes on."""
+    rng = np.random.default_rng(7)
+    pl = CorridorPlanner(rig)
+    for _ in range(15):
+        c = rng.uniform(-1.0, 1.0, (4, 50, 2))
+        c[1] = c[1] * 0.05 + [0.0, 0.9]  # tiny, near the bottom
+        c[2, :, 1] = -0.9  # a line in the sky
+        p = pl.plan_from_contours(c, int(rng.integers(0, 6)), speed=float(rng.uniform(0, 20)))
+        assert p.states.shape[1] == 4 and np.all(np.isfinite(p.states))
+        assert len(p.candidates) == 4

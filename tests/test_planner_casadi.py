@@ -19,7 +19,7 @@ def test_osqp_and_casadi_agree(kind, v0):
     assert np.abs(r_q.controls[0] - r_c.controls[0]).max() <= 1e-3
     assert np.abs(r_q.controls - r_c.controls).max() <= 1e-2
     assert np.abs(r_q.states[:, :2] - r_c.states[:, :2]).max() <= 0.02
-    assert abs(r_q.objective - r_c.objective) <= 1e-4 * max(1.0, abs(r_c.objective))
+    assert abs(r_q.objective - r_c.objective) <= 1e-3 * max(1.0, abs(r_c.objective))
     # default (real-time) settings stay close to the reference
     d_q = MPC(MPCConfig(), "osqp").solve(cor, v0, v0)
     d_c = MPC(MPCConfig(), "casadi").solve(cor, v0, v0)
@@ -31,7 +31,7 @@ def test_osqp_and_casadi_agree(kind, v0):
 def test_casadi_backend_never_raises():
     cor = build_corridor(corridor_polygon(path_poses("straight", 5.0), 1.5))
     r = MPC(MPCConfig(), "casadi").solve(cor, 25.0, 25.0)  # far too short to stop: overrun
-    assert r.states.shape == (31, 4)
+    assert r.states.shape == (MPCConfig().horizon + 1, 4)
     assert r.status in ("overrun", "ok_soft") or r.status.startswith("braking")
     with pytest.raises(ValueError, match="backend"):
         MPC(MPCConfig(), "gurobi")

@@ -128,12 +128,13 @@ def test_every_constraint_holds_at_the_solution(turn_corridor):
 def test_infeasible_qp_is_detected(turn_corridor):
     import osqp
 
-    cfg = MPCConfig(hard_stages=30)
+    T = MPCConfig().horizon
+    cfg = MPCConfig(hard_stages=T)
     impl, _, (x0, up, X, U, sd) = _qp_at_guess(turn_corridor, cfg)
     # an impossible corridor for the hard stages: lower bound above upper bound
     sd.pt_lo_hard = sd.pt_lo_hard * 0 + 0.5
     sd.pt_hi_hard = sd.pt_hi_hard * 0 + 0.4
-    qd, _, _ = impl.build(x0, up, X, U, sd, 30)
+    qd, _, _ = impl.build(x0, up, X, U, sd, T)
     s = osqp.OSQP()
     s.setup(qd.P, qd.q, qd.A, qd.l, qd.u, eps_abs=1e-4, eps_rel=1e-4, max_iter=20000, verbose=False)
     res = s.solve(raise_error=False)
@@ -143,8 +144,8 @@ def test_infeasible_qp_is_detected(turn_corridor):
     impl2.impl.solve_qp = lambda *a, **k: (None, res)  # every QP infeasible
     out = impl2.solve(turn_corridor, 8.0, 8.0)
     assert not out.ok and out.status.startswith("braking:infeasible")
-    assert out.states.shape == (31, 4) and out.controls.shape == (30, 2)
-    assert out.controls[-1, 0] == pytest.approx(cfg.a_min) or out.states[-1, 3] == 0.0
+    assert out.states.shape == (T + 1, 4) and out.controls.shape == (T, 2)
+    assert out.controls[-1, 0] == pytest.approx(cfg.a_min) or out.states[-1, 3] <= 1e-9
     assert np.all(np.diff(out.states[:, 3]) <= 1e-9)
 
 

@@ -1,0 +1,245 @@
+"""MPC and planner benchmark on recorded (ground-truth label) corridors. Prints ONE JSON object.
+
+    .venv/bin/python benchmarks/bench_mpc.py [--data DIR] [--solves 400] [--casadi-solves 200]
+                                             [--plans 200] [--candidates 6] [--out FILE.json]
+
+DIR holds episodes written by `python -m closed_loop.collect` (perception.data format); when it
+does not exist the 12-episode set is collected first (seed 500, ~1 min).
+
+Per episode, frame by frame, the label contour is back-projected, turned into a corridor and
+planned on with a warm-started receding-horizon MPC (the previous solution shifted and moved into
+the new frame). Two speed modes:
+- "closed": the speed comes from the previous plan (the car drives its own speed profile; the
+  corridor is the recorded one) - the headline footprint and timing figures;
+- "recorded": the expert's logged speed every frame. On the highway the expert drives 25 m/s with
+  label corridors of ~45 m: stopping inside is physically impossible (status "overrun", counted
+  separately from lateral violations).
+Solve times are wall-clock of MPC.solve (geometry, linearisation, OSQP matrix updates, solve,
+rollout, footprint check). plan_* timings: CorridorPlanner.plan_from_contours with K candidates
+(the label contour and K-1 jittered copies, like a sampler's spread).
+"""
+from __future__ import annotations
+
+import argparse
+import glob
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from corridor_planner import CorridorPlanner, MPC, MPCConfig, PlannerConfig  # noqa: E402
+from corridor_planner.backproject import backproject_contour  # noqa: E402
+from corridor_planner.corridor import build_corridor  # noqa: E402
+from perception.camera import CameraRig  # noqa: E402
+
+VIOLATION_TOL_M = 0.01
+
+
+def ensure_data(path: Path) -> None:
+    if list(path.glob("ep_*.npz")):
+        return
+    cmd = [sys.executable, "-m", "closed_loop.collect", "--out", str(path), "--episodes", "12", "--seed", "500",
+           "--workers", "1"]
+    print(f"collecting {' '.join(cmd)}", file=sys.stderr)
+    subprocess.run(cmd, check=True, cwd=ROOT, stdout=sys.stderr)
+
+
+def load_episodes(path: Path):
+    eps = []
+    for f in sorted(glob.glob(str(path / "ep_*.npz"))):
+        with np.load(f, allow_pickle=False) as z:
+            meta = json.loads(str(z["meta"]))
+            eps.append({"name": Path(f).stem, "rig": CameraRig.from_dict(meta["rig"]),
+                        "scenario": meta["scenario"], "scenario_class": meta["scenario_class"],
+                        "contour": z["contour"], "valid": z["valid"], "speed": z["ego_speed"],
+                        "command": z["command"]})
+    return eps
+
+
+def pct(x, q):
+    return float(np.percentile(np.asarray(x, dtype=float), q)) if len(x) else float("nan")
+
+
+def run_mpc(eps, backend: str, mode: str, max_solves: int, cfg: MPCConfig):
+    """Receding-horizon solves over the episodes; returns timing and footprint statistics."""
+    times, cpu, iters, statuses = [], [], [], {}
+    lateral, overrun_depth, any_depth, overrun_flags = [], [], [], []
+    n_overrun = 0
+    n_unusable = 0
+    n = 0
+    for ep in eps:
+        mpc = MPC(cfg, backend)
+        prev = None
+        for t in range(len(ep["valid"])):
+            if n >= max_solves:
+                break
+            if not ep["valid"][t]:
+                prev = None
+                continue
+            g = backproject_contour(ep["rig"], ep["contour"][t])
+            if not g.ok:
+                prev = None
+                continue
+            cor = build_corridor(g.polygon)
+            v_rec = max(0.0, float(ep["speed"][t]))
+            v = v_rec if (mode == "recorded" or prev is None) else float(np.interp(0.1, prev.times, prev.states[:, 3]))
+            guess = mpc.shifted_guess(None, 0.1) if prev is not None else None
+            u_prev = prev.controls[0] if prev is not None else np.zeros(2)
+            t0, c0 = time.perf_counter(), time.thread_time()
+            res = mpc.solve(cor, v, max(v_rec, 5.0), u_prev=u_prev, guess=guess)
+            dt = (time.perf_counter() - t0) * 1e3
+            dc = (time.thread_time() - c0) * 1e3
+            statuses[res.status] = statuses.get(res.status, 0) + 1
+            if guess is not None:  # warm-started solves only
+                times.append(dt)
+                cpu.append(dc)
+                iters.append(res.iterations)
+                n += 1
+            depth = res.footprint_depth if res.footprint_depth is not None else np.zeros(len(res.states))
+            # split: stages whose front is within the corridor's usable extent vs beyond its end
+            s_c, _ = cor.project(res.states[:, :2])
+            inside = s_c + cfg.length_m / 2 <= cor.usable_length + 1e-6
+            lat = float(depth[inside].max()) if inside.any() else 0.0
+            if res.status.startswith("braking:corridor_"):
+                # the corridor itself failed the checks (too short / narrow): the braking
+                # trajectory is not planned in it, so it is not held against it
+                n_unusable += 1
+                prev = res
+                continue
+            lateral.append(lat)
+            any_depth.append(float(depth.max()))
+            overrun_flags.append(bool(res.info.get("overrun")))
+            if res.info.get("overrun"):
+                n_overrun += 1
+                overrun_depth.append(float(depth.max()))
+            prev = res
+        if n >= max_solves:
+            break
+    any_depth = np.asarray(any_depth)
+    lateral = np.asarray(lateral)
+    return {
+        "solves": int(n), "median_ms": pct(times, 50), "p95_ms": pct(times, 95), "p99_ms": pct(times, 99),
+        "max_ms": float(np.max(times)) if times else float("nan"),
+        "cpu_median_ms": pct(cpu, 50), "cpu_p95_ms": pct(cpu, 95), "cpu_p99_ms": pct(cpu, 99),
+        "iterations_median": pct(iters, 50), "iterations_p95": pct(iters, 95),
+        "statuses": statuses,
+        "footprint_violations": int((any_depth > VIOLATION_TOL_M).sum()),
+        "footprint_violations_lateral": int((lateral > VIOLATION_TOL_M).sum()),
+        "footprint_max_depth_m": float(any_depth.max()) if len(any_depth) else 0.0,
+        "footprint_depth_p99_m": pct(any_depth, 99),
+        "overrun_solves": int(n_overrun),
+        "footprint_violations_excluding_overrun": int(((any_depth > VIOLATION_TOL_M) & ~np.asarray(overrun_flags, bool)).sum()),
+        "unusable_corridor_brakes": int(n_unusable),
+        "planned_frames": int(len(any_depth)),
+    }
+
+
+def run_plans(eps, n_plans: int, K: int, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    totals, stages, depth, raw_depth, statuses = [], {}, [], [], {}
+    n = 0
+    from corridor_planner.mpc import footprint_violation
+
+    for ep in eps:
+        pl = CorridorPlanner(ep["rig"], PlannerConfig())
+        ctx = "intersection" if ep["scenario_class"] == "intersection" else "multi_lane"
+        first = True
+        for t in range(len(ep["valid"])):
+            if n >= n_plans:
+                break
+            if not ep["valid"][t]:
+                continue
+            c = ep["contour"][t].astype(np.float64)
+            cands = [c]
+            for _ in range(K - 1):  # a sampler's spread: small shifts and scalings about the bottom centre
+                shift = rng.normal(0.0, 0.01, 2)
+                scale = 1.0 + rng.normal(0.0, 0.02)
+                cands.append((c - [0.0, 1.0]) * scale + [0.0, 1.0] + shift)
+            p = pl.plan_from_contours(np.stack(cands), int(ep["command"][t]), speed=float(ep["speed"][t]),
+                                      target_speed=max(5.0, float(ep["speed"][t])), context=ctx)
+            statuses[p.status] = statuses.get(p.status, 0) + 1
+            if not first:
+                totals.append(p.timings["total"])
+                for k, v in p.timings.items():
+                    stages.setdefault(k, []).append(v)
+                n += 1
+            first = False
+            depth.append(p.footprint_depth_m)
+            if p.selected >= 0:
+                cor = p.candidates[p.selected].corridor
+                raw_depth.append(float(np.max(footprint_violation(p.states, cor.raw_polygon))))
+        if n >= n_plans:
+            break
+    d = np.asarray([x for x in depth if np.isfinite(x)])
+    return {
+        "plans": int(n), "candidates": K,
+        "plan_median_ms": pct(totals, 50), "plan_p95_ms": pct(totals, 95), "plan_p99_ms": pct(totals, 99),
+        "plan_stage_median_ms": {k: round(pct(v, 50), 3) for k, v in stages.items()},
+        "plan_stage_p95_ms": {k: round(pct(v, 95), 3) for k, v in stages.items()},
+        "plan_statuses": statuses,
+        "plan_footprint_violations": int((d > VIOLATION_TOL_M).sum()),
+        "plan_footprint_max_depth_m": float(d.max()) if len(d) else 0.0,
+        "plan_raw_polygon_depth_p95_m": pct(raw_depth, 95),
+        "plan_raw_polygon_depth_max_m": float(np.max(raw_depth)) if raw_depth else 0.0,
+    }
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--data", default="/tmp/planner_data")
+    ap.add_argument("--solves", type=int, default=400)
+    ap.add_argument("--casadi-solves", type=int, default=200)
+    ap.add_argument("--plans", type=int, default=200)
+    ap.add_argument("--candidates", type=int, default=6)
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args(argv)
+    data = Path(args.data)
+    ensure_data(data)
+    eps = load_episodes(data)
+    cfg = MPCConfig()
+    load0 = os.getloadavg()
+    t0 = time.perf_counter()
+    osqp_closed = run_mpc(eps, "osqp", "closed", args.solves, cfg)
+    osqp_rec = run_mpc(eps, "osqp", "recorded", args.solves, cfg)
+    cas = run_mpc(eps, "casadi", "closed", args.casadi_solves, cfg)
+    plans = run_plans(eps, args.plans, args.candidates)
+    import casadi
+    import osqp
+    import shapely
+
+    out = {
+        "osqp_median_ms": osqp_closed["median_ms"], "osqp_p95_ms": osqp_closed["p95_ms"],
+        "osqp_p99_ms": osqp_closed["p99_ms"], "osqp_max_ms": osqp_closed["max_ms"],
+        "osqp_solves": osqp_closed["solves"],
+        "casadi_median_ms": cas["median_ms"], "casadi_p95_ms": cas["p95_ms"], "casadi_p99_ms": cas["p99_ms"],
+        "casadi_solves": cas["solves"],
+        "footprint_violations": osqp_closed["footprint_violations"],
+        "footprint_violation_tol_m": VIOLATION_TOL_M,
+        "plan_p95_ms": plans["plan_p95_ms"], "plan_median_ms": plans["plan_median_ms"],
+        "osqp_closed_speed": osqp_closed, "osqp_recorded_speed": osqp_rec, "casadi_closed_speed": cas,
+        "plan_from_contours": plans,
+        "targets": {"osqp_p99_ms": 5.0, "plan_p95_ms": 60.0, "footprint_violations": 0},
+        "config": {"mpc": cfg.to_dict(), "planner": PlannerConfig().to_dict(), "data": str(data),
+                   "episodes": [e["name"] for e in eps], "solves": args.solves,
+                   "casadi_solves": args.casadi_solves, "plans": args.plans},
+        "machine": {"cpus": os.cpu_count(), "loadavg_start": load0, "loadavg_end": os.getloadavg(),
+                    "python": platform.python_version(), "osqp": osqp.__version__,
+                    "casadi": casadi.__version__, "shapely": shapely.__version__},
+        "wall_s": time.perf_counter() - t0,
+    }
+    text = json.dumps(out, sort_keys=False, default=float)
+    if args.out:
+        Path(args.out).write_text(json.dumps(out, indent=2, default=float) + "\n")
+    print(text)
+
+
+if __name__ == "__main__":
+    main()
