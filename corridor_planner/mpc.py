@@ -106,7 +106,7 @@ class MPCConfig:
     osqp_rho: float = 0.1
     warm_duals: bool = True
     cost_scale: float = 1e-3  # the QP's objective is multiplied by this (OSQP's dual tolerance is absolute)
-    max_iter_retries: int = 3  # a QP not converged at max_iter continues this many times more
+    max_iter_retries: int = 1  # a QP not converged at max_iter continues this many times more
     accept_prim_res: float = 5e-2  # a solve stopped at max_iter is used when its primal residual is this small
     # CasADi
     ipopt_tol: float = 1e-7
