@@ -26,7 +26,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 import shapely
-from shapely.geometry import MultiPolygon, Polygon, box
+from shapely.geometry import Polygon, box
 
 from perception.camera import CameraRig
 from perception.contour import to_pixels
@@ -214,7 +214,7 @@ def backproject_contour(rig: CameraRig, contour: np.ndarray,
     return GroundPolygon(True, "ok", full, gpoly, clipped)
 
 
-def project_polygon_to_contour(rig: CameraRig, polygon_ego, n: int = 50, step_m: float = 0.25):
+def project_polygon_to_contour(rig: CameraRig, polygon_ego, n: int = 50):
     """A ground polygon (ego frame, m; shapely or (M, 2)) -> its outline as seen by the rig: the
     visible part of the boundary, projected and resampled into an (n, 2) normalized contour by
     rasterising it like the labels (perception.contour). Returns a ContourResult.
