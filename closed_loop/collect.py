@@ -3,8 +3,9 @@
     python -m closed_loop.collect --out DIR --episodes N --seed S [--workers W] [--commands ...]
                                   [--traffic X] [--randomize-appearance]
 
-Episode i (0-based) drives command `commands[i % len(commands)]` with seed `S + i` in the
-command's scenario (closed_loop.scenarios), rendered frame by frame by the front camera, and is
+Episode i (0-based) drives the i-th command of a repeating schedule (lane changes, whose episodes
+are short, three times per cycle; `CollectConfig.command_weights`) with seed `S + i`, in the
+command's scenario (closed_loop.scenarios; where several serve it, they alternate by cycle), rendered frame by frame by the front camera, and is
 written to DIR/ep_{i:06d}.npz (format: perception.data) atomically. Episodes in which the expert
 crashed are dropped from the labels and recorded in DIR/dropped/ep_{i:06d}.json (counted in the
 manifest). A rerun on the same DIR resumes: finished episodes are skipped, and the manifest is
@@ -45,6 +46,11 @@ class CollectConfig:
     traffic: float = 1.0
     randomize_appearance: bool = False
     # log every k-th policy step, per command, so that commands get similar frame counts
+    # episodes per schedule cycle for each command: lane-change episodes end once the change is
+    # done (~16-19 logged frames against 40-60 for the others; measured on 359 episodes)
+    command_weights: dict[str, int] = field(default_factory=lambda: {
+        "turn_left": 1, "turn_right": 1, "go_straight": 1,
+        "follow_lane": 1, "change_lane_left": 3, "change_lane_right": 3})
     # (measured on 60 pilot episodes: intersection episodes are long, lane changes short)
     frame_stride: dict[str, int] = field(default_factory=lambda: {
         "turn_left": 3, "turn_right": 2, "go_straight": 3,
@@ -62,9 +68,17 @@ class CollectConfig:
         return d
 
 
-def episode_job(index: int, cfg: CollectConfig) -> tuple[int, str]:
-    """(episode index, command) of job `index`."""
-    return cfg.seed + index, cfg.commands[index % len(cfg.commands)]
+def command_schedule(cfg: CollectConfig) -> list[str]:
+    """One cycle of commands, interleaved round by round so any prefix stays balanced."""
+    w = {c: max(1, int(cfg.command_weights.get(c, 1))) for c in cfg.commands}
+    return [c for r in range(max(w.values())) for c in cfg.commands if w[c] > r]
+
+
+def episode_job(index: int, cfg: CollectConfig) -> tuple[int, str, int]:
+    """(seed, command, cycle) of episode `index`: the cycle picks the scenario where several serve
+    the command (follow_lane: highway / curved road), independently of the seed's parity."""
+    sched = command_schedule(cfg)
+    return cfg.seed + index, sched[index % len(sched)], index // len(sched)
 
 
 def run_episode(index: int, cfg: CollectConfig, out_dir: str) -> dict:
@@ -72,8 +86,8 @@ def run_episode(index: int, cfg: CollectConfig, out_dir: str) -> dict:
     from closed_loop.expert import Expert
     from closed_loop.scenarios import EpisodeMonitor, make_env, scenario_for_command
 
-    seed, command = episode_job(index, cfg)
-    sc = scenario_for_command(command, seed)
+    seed, command, cycle = episode_job(index, cfg)
+    sc = scenario_for_command(command, cycle)
     env = make_env(sc, command, seed, cfg.traffic)
     u = env.unwrapped
     cam_cfg = replace(cfg.camera, appearance=replace(cfg.camera.appearance, randomize=cfg.randomize_appearance))
