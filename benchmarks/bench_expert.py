@@ -7,7 +7,9 @@ Runs N episodes per command (seeds S .. S+N-1; the scenario of a follow_lane epi
 its seed, see ``closed_loop.scenarios.scenario_for_command``) and prints ONE JSON object to
 stdout: per command {episodes, collisions, collision_rate (+ 95 % Wilson interval),
 success_rate, timeouts, mean_steps, mean_ms_per_step, ...} plus the config. A tqdm progress
-bar goes to stderr. ``mean_ms_per_step`` is wall time per policy step, expert + ``env.step``.
+bar goes to stderr. ``mean_ms_per_step`` is wall time per policy step, expert + ``env.step``
+(``mean_ms_expert_per_step``: the expert alone), weighted by steps; with ``--workers`` > 1 the
+processes share the cores, so take timings from ``--workers 1``.
 """
 from __future__ import annotations
 
@@ -48,7 +50,8 @@ def _episode(args: tuple[str, int, float]) -> dict:
     sc = scenario_for_command(command, seed)
     r = rollout(sc, command, seed, traffic)
     return {"command": command, "seed": seed, "scenario": sc.name, "steps": r.steps, "crashed": r.crashed,
-            "success": r.success, "timeout": r.timeout, "ms_per_step": r.ms_per_step}
+            "success": r.success, "timeout": r.timeout, "ms_per_step": r.ms_per_step,
+            "ms_expert_per_step": r.ms_expert_per_step}
 
 
 def summarize(rows: list[dict]) -> dict:
@@ -68,6 +71,8 @@ def summarize(rows: list[dict]) -> dict:
         "mean_steps_success": (sum(r["steps"] for r in rows if r["success"]) / s) if s else None,
         "max_steps_success": max((r["steps"] for r in rows if r["success"]), default=None),
         "mean_ms_per_step": sum(r["ms_per_step"] * r["steps"] for r in rows) / max(sum(r["steps"] for r in rows), 1),
+        "mean_ms_expert_per_step": (sum(r["ms_expert_per_step"] * r["steps"] for r in rows)
+                                    / max(sum(r["steps"] for r in rows), 1)),
         "scenarios": {name: sum(r["scenario"] == name for r in rows) for name in sorted({r["scenario"] for r in rows})},
         "crashed_seeds": [r["seed"] for r in rows if r["crashed"]],
         "timeout_seeds": [r["seed"] for r in rows if r["timeout"]],

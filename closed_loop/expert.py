@@ -49,7 +49,7 @@ from closed_loop.scenarios import (INTERSECTION_DESTINATIONS, LANE_CHANGE_OFFSET
                                    ScenarioConfig, get_scenario)
 from perception.commands import command_name
 
-__all__ = ["ExpertConfig", "Expert", "scenario_of_env"]
+__all__ = ["ExpertConfig", "Expert", "Rollout", "rollout", "scenario_of_env"]
 
 LaneIndex = tuple
 
@@ -92,6 +92,8 @@ class ExpertConfig:
     stop_tau: float = 0.5  # speed-tracking time constant towards that profile [s]
     max_stop_decel: float = 4.5  # if stopping before a conflict needs more, commit [m/s^2]
     zone_clearance: float = 1.0  # the ego centre stops this far before an unsafe zone [m]
+    box_blocked_speed: float = 2.0  # a leader slower than this along the path may block the box [m/s]
+    box_clearance: float = 3.0  # room needed behind such a leader beyond the box [m]
     # Emergency
     emergency_horizon: float = 1.5  # [s]
     escape_acceleration: float = 3.0  # tried when braking does not avoid a predicted collision [m/s^2]
@@ -117,46 +119,49 @@ def _lane_curvature(lane: AbstractLane) -> float:
     return 0.0  # other lane types are not used by the scenarios
 
 
+def _lane_points(lane: AbstractLane, s: np.ndarray) -> np.ndarray:
+    """Centre-line points (N, 2) of ``lane`` at longitudinal coordinates ``s`` (N,) [m]; vectorized
+    for the straight and circular lanes the scenarios use (same formulas as their ``position``)."""
+    if isinstance(lane, StraightLane):
+        return lane.start[None, :] + s[:, None] * lane.direction[None, :]
+    if isinstance(lane, CircularLane):
+        phi = lane.direction * s / lane.radius + lane.start_phase
+        return lane.center[None, :] + lane.radius * np.stack([np.cos(phi), np.sin(phi)], -1)
+    return np.array([lane.position(float(x), 0.0) for x in s]).reshape(-1, 2)
+
+
 class _PathCache:
-    """Centre lines of lanes sampled every ``step`` metres, cached per lane index (lanes are static)."""
+    """Centre lines along lane sequences, sampled every ``step`` metres (computed per call: the
+    highway's lanes are 10 km long, so nothing is cached)."""
 
     def __init__(self, network, step: float = 1.0):
-        self.network, self.step, self._pts = network, step, {}
-
-    def samples(self, index: LaneIndex) -> tuple[np.ndarray, np.ndarray, float]:
-        if index not in self._pts:
-            lane = self.network.get_lane(index)
-            s = np.arange(0.0, lane.length + 1e-9, self.step)
-            pts = np.array([lane.position(float(x), 0.0) for x in s])
-            self._pts[index] = (s, pts, _lane_curvature(lane))
-        return self._pts[index]
+        self.network, self.step = network, step
 
     def path(self, position: np.ndarray, lanes: list[LaneIndex], length: float
              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Points (N, 2), arc lengths (N,) from ``position``'s projection and curvature (N,) along
         ``lanes`` (the first one holds ``position``), at most ``length`` m."""
         pts_all, sig_all, kap_all = [], [], []
-        offset = 0.0
+        done = 0.0  # arc length covered by the previous lanes
         for i, index in enumerate(lanes):
-            s, pts, kappa = self.samples(index)
-            lane_len = self.network.get_lane(index).length
+            lane = self.network.get_lane(index)
+            s_start = float(lane.local_coordinates(position)[0]) if i == 0 else 0.0
+            s_start = min(max(s_start, 0.0), lane.length) if i else s_start
+            s_end = min(lane.length, s_start + (length - done))
             if i == 0:
-                s0 = float(self.network.get_lane(index).local_coordinates(position)[0])
-                keep = s > s0
-                sig = np.concatenate([[0.0], s[keep] - s0])
-                p = np.concatenate([[self.network.get_lane(index).position(s0, 0.0)], pts[keep]])
-                offset = lane_len - s0
+                s = np.concatenate([[s_start], np.arange(math.floor(s_start / self.step + 1) * self.step,
+                                                         s_end + 1e-9, self.step)])
             else:
-                sig, p = s + offset, pts
-                offset += lane_len
-            pts_all.append(p)
-            sig_all.append(sig)
-            kap_all.append(np.full(len(sig), kappa))
-            if offset >= length:
+                s = np.arange(0.0, s_end + 1e-9, self.step)
+            pts_all.append(_lane_points(lane, s))
+            sig_all.append(s - s_start + done)
+            kap_all.append(np.full(len(s), _lane_curvature(lane)))
+            done += lane.length - s_start
+            if done >= length:
                 break
-        sig = np.concatenate(sig_all)
-        keep = sig <= length
-        return np.concatenate(pts_all)[keep], sig[keep], np.concatenate(kap_all)[keep]
+        pts, sig, kap = np.concatenate(pts_all), np.concatenate(sig_all), np.concatenate(kap_all)
+        keep = np.concatenate([[True], np.diff(sig) > 1e-6])  # lane joints give repeated points
+        return pts[keep], sig[keep], kap[keep]
 
 
 def _lane_sequence(network, start: LaneIndex, route: list | None, n: int = 4) -> list[LaneIndex]:
@@ -256,7 +261,13 @@ class Expert:
     ``act()`` returns the normalized ContinuousAction ``[a / a_max, delta / delta_max]`` in
     [-1, 1] (float64, shape (2,)); ``last_action_physical`` holds ``[a m/s^2, delta rad]``
     (delta > 0 steers to the driver's right, highway-env's convention). ``state`` names the
-    last decision (``cruise``, ``yield``, ``committed``, ``lane_change``, ``emergency``...).
+    last decision: ``cruise``, ``lane_change`` (target lane switched, not reached yet), ``go`` /
+    ``yield`` / ``committed`` (intersection), ``emergency`` (full braking) or ``escape`` (full
+    acceleration) from the safety filter, ``crashed``. ``debug["blocker"]`` holds the last
+    conflict that made the ego yield.
+
+    The expert keeps internal state (route progress, lane change started, committed), so make one
+    per episode, right after ``make_env``, and call ``act`` exactly once per ``env.step``.
     """
 
     def __init__(self, env: gym.Env, command: str | int, scenario: str | ScenarioConfig | None = None,
@@ -305,6 +316,7 @@ class Expert:
         self.committed = False
         self.state = "init"
         self.debug: dict = {}
+        self._last_leader: Vehicle | None = None
         self.last_action_physical = np.zeros(2)
 
     # ---------------------------------------------------------------- helpers
@@ -584,6 +596,7 @@ class Expert:
         pts, sig, kap = self.paths.path(g.position, self._ego_lanes(), c.path_length)
         speed_ref = min(self._speed_ref(sig, kap), max(speed_bias, 1.0))
         leader, gap, v_lead = self._leader(pts, sig, others)
+        self._last_leader = leader
         acc = self._idm(speed_ref, gap, v_lead)
         self.state = "cruise"
         if g.lane_index[:2] == g.target_lane_index[:2] and g.lane_index != g.target_lane_index:
@@ -595,15 +608,18 @@ class Expert:
         # Intersection: gap acceptance at the stop line.
         if self.stop_lane is not None:
             aligned = leader is not None and abs(v_lead) > 0.7 * leader.speed and v_lead > 0
-            acc = min(acc, self._intersection(pts, sig, others, leader if aligned else None, speed_ref))
+            acc = min(acc, self._intersection(pts, sig, others, leader if aligned else None, speed_ref,
+                                              gap if leader is not None and v_lead < c.box_blocked_speed else math.inf))
 
         acc = self._safety_filter(pts, sig, others, float(np.clip(acc, *self.acc_range)))
         return self._finish(acc, steering)
 
-    def _intersection(self, pts, sig, others, leader, speed_ref) -> float:
-        """Acceleration bound from gap acceptance (inf when not limiting). Before the stop line the
-        ego stops short of the line, or of the first unsafe conflict zone when it has already
-        crept past the line; it commits once it cannot stop before that zone any more."""
+    def _intersection(self, pts, sig, others, leader, speed_ref, slow_leader_gap: float) -> float:
+        """Acceleration bound from gap acceptance (inf when not limiting). On the approach the ego
+        stops short of the line (or where it is, when it has crept past its stopping point); it
+        commits once past the line, or once it cannot stop before the first unsafe conflict zone
+        with ``max_stop_decel``. It does not enter the box while a slow or standing vehicle
+        (``slow_leader_gap``, IDM gap [m]) would leave it no room to clear the box."""
         c, g = self.cfg, self.ghost
         stop = self.road.network.get_lane(self.stop_lane)
         if self.committed:
@@ -614,11 +630,17 @@ class Expert:
             return math.inf
         skip = {id(leader)} if leader is not None else set()
         zone = self._blocking_zone(pts, sig, others, skip, speed_ref)
+        s_e = stop.local_coordinates(g.position)[0]
+        if math.isfinite(slow_leader_gap):  # don't block the box
+            inner = next((r for r in g.route if r[0] == self.stop_lane[1]), None)
+            inner_len = self.road.network.get_lane(inner[:2] + (0,)).length if inner is not None else 0.0
+            if slow_leader_gap < stop.length - s_e + inner_len + g.LENGTH + c.box_clearance:
+                zone = min(zone, stop.length - s_e - g.LENGTH / 2 + c.zone_clearance)  # front at the line
+                self.debug["box_blocked_by"] = (self._last_leader, round(slow_leader_gap, 1))
         if not math.isfinite(zone):
             self.state = "go"
             return math.inf
         d_zone = zone - c.zone_clearance  # centre stopping point before the zone
-        s_e = stop.local_coordinates(g.position)[0]
         d_line = stop.length - g.LENGTH / 2 - c.stop_line_offset - s_e
         d_stop = min(max(d_line, 0.0), d_zone)  # crept past the stopping point: hold there
         if g.speed ** 2 > 2 * c.max_stop_decel * max(d_zone, 0.0):
@@ -654,7 +676,8 @@ class Expert:
 class Rollout:
     """One expert episode: normalized actions (T, 2), physical actions (T, 2) [m/s^2, rad], ego
     sim states (T + 1, 4) [x m, y m, heading rad, speed m/s] (index 0 = after reset), the expert's
-    decision per step, the outcome and the wall time per step [ms] (env.step + expert)."""
+    decision per step, the outcome and the wall time per step [ms]: ``ms_per_step`` for
+    ``expert.act()`` + ``env.step``, ``ms_expert_per_step`` for ``expert.act()`` alone."""
 
     scenario: str
     command: str
@@ -668,6 +691,7 @@ class Rollout:
     success: bool
     timeout: bool
     ms_per_step: float
+    ms_expert_per_step: float
 
     @property
     def steps(self) -> int:
@@ -691,9 +715,12 @@ def rollout(scenario: str | ScenarioConfig, command: str | int, seed: int, traff
         acts, phys, decisions = [], [], []
         limit = max_steps or sc.max_steps
         t0 = time.perf_counter()
+        t_expert = 0.0
         status = mon.status(env)
         while len(acts) < limit:
+            t1 = time.perf_counter()
             a = expert.act()
+            t_expert += time.perf_counter() - t1
             env.step(a)
             mon.update(env)
             acts.append(a)
@@ -703,11 +730,12 @@ def rollout(scenario: str | ScenarioConfig, command: str | int, seed: int, traff
             status = mon.status(env)
             if status.done:
                 break
-        ms = (time.perf_counter() - t0) * 1000.0 / max(len(acts), 1)
+        n = max(len(acts), 1)
+        ms = (time.perf_counter() - t0) * 1000.0 / n
         return Rollout(scenario=sc.name, command=command_name(command), seed=int(seed), traffic=float(traffic),
                        actions=np.array(acts).reshape(-1, 2), actions_physical=np.array(phys).reshape(-1, 2),
                        states=np.array(states), decisions=decisions, crashed=status.crashed,
                        success=status.success, timeout=not (status.crashed or status.success),
-                       ms_per_step=ms)
+                       ms_per_step=ms, ms_expert_per_step=t_expert * 1000.0 / n)
     finally:
         env.close()

@@ -44,7 +44,8 @@ from perception.commands import COMMANDS, command_id, command_name
 __all__ = [
     "ScenarioConfig", "SCENARIOS", "INTERSECTION_DESTINATIONS", "LANE_CHANGE_OFFSET",
     "IntersectionIDMVehicle", "CurvedRoadEnv", "scenario_for_command", "get_scenario", "make_env",
-    "EpisodeMonitor", "EpisodeStatus", "command_completed", "ego_lane_offset",
+    "EpisodeMonitor", "EpisodeStatus", "command_completed", "ego_lane_offset", "with_overrides",
+    "IDM_DEFAULTS", "IDM_INTERSECTION", "HIGHWAY_ENV_SPAWN_RATE",
 ]
 
 # --------------------------------------------------------------------------------------------------
