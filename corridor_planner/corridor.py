@@ -26,9 +26,10 @@ import shapely
 from shapely.geometry import Polygon
 
 from perception.labels import EGO_LENGTH, EGO_WIDTH
+from perception.manoeuvre import (KAPPA_MAX, Caster as _Caster, cast_cross_sections, march_centre_line,  # noqa: F401
+                                  resample_polyline, smooth_centre_line)
+from perception.manoeuvre import smooth_polyline as _smooth
 
-# the bicycle's largest curvature: sin(atan(0.5 tan(pi/4))) / (L/2)
-KAPPA_MAX = float(np.sin(np.arctan(0.5)) / (EGO_LENGTH / 2))
 
 
 @dataclass(frozen=True)
@@ -67,82 +68,6 @@ def polygon_edges(poly: Polygon) -> tuple[np.ndarray, np.ndarray]:
     a = np.concatenate([r[:-1] for r in rings], 0)
     b = np.concatenate([r[1:] for r in rings], 0)
     return a, b
-
-
-def cast_cross_sections(a: np.ndarray, b: np.ndarray, origins: np.ndarray, normals: np.ndarray,
-                        max_t: float = 1e3) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Intersect lines o + t n with the edges (a, b) of a polygon.
-
-    origins, normals: (S, 2). Returns (t_minus (S,), t_plus (S,), inside (S,)): the nearest
-    boundary crossings below and above t = 0 (clipped to +-max_t) and whether o is inside
-    (odd number of crossings for t > 0).
-    """
-    o = origins[:, None, :]
-    n = normals[:, None, :]
-    e = (b - a)[None]
-    ao = a[None] - o
-    den = n[..., 0] * e[..., 1] - n[..., 1] * e[..., 0]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t = (ao[..., 0] * e[..., 1] - ao[..., 1] * e[..., 0]) / den
-        u = (ao[..., 0] * n[..., 1] - ao[..., 1] * n[..., 0]) / den
-    hit = (np.abs(den) > 1e-12) & (u >= 0.0) & (u < 1.0)
-    tp = np.where(hit & (t > 0), t, np.inf).min(1)
-    tm = np.where(hit & (t <= 0), t, -np.inf).max(1)
-    inside = (np.count_nonzero(hit & (t > 0), axis=1) % 2) == 1
-    return np.clip(tm, -max_t, 0.0), np.clip(tp, 0.0, max_t), inside
-
-
-class _Caster:
-    """Single-line version of cast_cross_sections with the edge data prepared once (the march
-    casts one line per step, where numpy's per-call overhead dominates)."""
-
-    def __init__(self, a: np.ndarray, b: np.ndarray):
-        self.ax, self.ay = a[:, 0].copy(), a[:, 1].copy()
-        self.ex, self.ey = (b - a)[:, 0].copy(), (b - a)[:, 1].copy()
-
-    def __call__(self, o: np.ndarray, n: np.ndarray, max_t: float):
-        nx, ny = float(n[0]), float(n[1])
-        aox = self.ax - float(o[0])
-        aoy = self.ay - float(o[1])
-        den = nx * self.ey - ny * self.ex
-        ok = np.abs(den) > 1e-12
-        den = np.where(ok, den, 1.0)
-        t = (aox * self.ey - aoy * self.ex) / den
-        u = (aox * ny - aoy * nx) / den
-        hit = ok & (u >= 0.0) & (u < 1.0)
-        th = t[hit]
-        pos = th[th > 0]
-        neg = th[th <= 0]
-        tp = min(float(pos.min()), max_t) if len(pos) else max_t
-        tm = max(float(neg.max()), -max_t) if len(neg) else -max_t
-        return tm, tp, (len(pos) % 2) == 1
-
-
-def _smooth(pts: np.ndarray, window: int) -> np.ndarray:
-    """Moving average along a polyline (K, 2), first point fixed, window shrinking at the ends."""
-    if window <= 1 or len(pts) < 3:
-        return pts
-    half = window // 2
-    c = np.concatenate([np.zeros((1, 2)), np.cumsum(pts, 0)], 0)
-    idx = np.arange(len(pts))
-    h = np.minimum(half, np.minimum(idx, len(pts) - 1 - idx))
-    out = (c[idx + h + 1] - c[idx - h]) / (2 * h + 1)[:, None]
-    out[0] = pts[0]
-    return out
-
-
-def resample_polyline(pts: np.ndarray, ds: float) -> tuple[np.ndarray, np.ndarray]:
-    """Polyline (K, 2) -> (s (S,), points (S, 2)) every ds metres of arc length (last point kept)."""
-    seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
-    keep = np.concatenate([[True], seg > 1e-9])
-    pts = pts[keep]
-    cum = np.concatenate([[0.0], np.cumsum(seg[seg > 1e-9])])
-    if cum[-1] <= 0:
-        return np.zeros(1), pts[:1]
-    s = np.arange(0.0, cum[-1], ds)
-    if cum[-1] - s[-1] > 1e-6:
-        s = np.append(s, cum[-1])
-    return s, np.stack([np.interp(s, cum, pts[:, 0]), np.interp(s, cum, pts[:, 1])], 1)
 
 
 @dataclass
@@ -309,47 +234,15 @@ def build_corridor(polygon, cfg: CorridorConfig = CorridorConfig(), start=(0.0, 
         return _degenerate(poly, p, h, cfg, "empty_polygon")
     a, b = polygon_edges(poly)
     W = cfg.max_half_width_m
-    cast = _Caster(a, b)
-    inside0 = cast(p, np.array([-np.sin(h), np.cos(h)]), W)[2]
-    if not inside0:
+    # the centre-line march is perception.manoeuvre's (the manoeuvre classifier uses the same line)
+    pts_a, h = march_centre_line(a, b, (p[0], p[1], h), step_m=cfg.march_step_m, step_far_m=cfg.march_step_far_m,
+                                 far_from_m=cfg.march_far_from_m, max_length_m=cfg.max_length_m,
+                                 max_half_width_m=W, end_width_m=cfg.end_width_m, kappa_max=cfg.kappa_max)
+    if pts_a is None:
         return _degenerate(poly, p, h, cfg, "start_outside", (a, b))
-    pts = [p.copy()]
-    s = 0.0
-    end_extra = 0.0
-    while s < cfg.max_length_m:
-        step = cfg.march_step_m if s < cfg.march_far_from_m else cfg.march_step_far_m
-        max_dh = cfg.kappa_max * step * 1.5
-        dirv = np.array([np.cos(h), np.sin(h)])
-        n = np.array([-dirv[1], dirv[0]])
-        q = p + step * dirv
-        tm, tp, inside = cast(q, n, W)
-        if (not inside or tp - tm < cfg.end_width_m or tm <= -W + 1e-9 or tp >= W - 1e-9):
-            # far end: distance from p straight ahead to the boundary
-            _, tf, _ = cast(p, dirv, 2 * step)
-            end_extra = float(min(tf, step))
-            break
-        mid = q + 0.5 * (tm + tp) * n
-        hn = float(np.arctan2(mid[1] - p[1], mid[0] - p[0]))
-        dh = (hn - h + np.pi) % (2 * np.pi) - np.pi
-        if abs(dh) <= max_dh:
-            h, p = hn, mid
-        else:
-            h = h + float(np.clip(dh, -max_dh, max_dh))
-            p = p + step * np.array([np.cos(h), np.sin(h)])
-        s += float(np.linalg.norm(pts[-1] - p))
-        pts.append(p.copy())
-    pts_a = np.asarray(pts)
-    if len(pts_a) >= 2 and end_extra > 1e-6:
-        last_dir = pts_a[-1] - pts_a[-2]
-        last_dir /= max(np.linalg.norm(last_dir), 1e-9)
-        pts_a = np.vstack([pts_a, pts_a[-1] + end_extra * last_dir])
-    elif len(pts_a) == 1 and end_extra > 1e-6:
-        pts_a = np.vstack([pts_a, pts_a[-1] + end_extra * np.array([np.cos(h), np.sin(h)])])
     if len(pts_a) < 2:
         return _degenerate(poly, pts_a[0], h, cfg, "too_short", (a, b))
-    _, even = resample_polyline(pts_a, 1.0)
-    sm = _smooth(even, int(round(cfg.smooth_m / 1.0)) | 1)
-    ss, cen = resample_polyline(sm, cfg.ds_m)
+    ss, cen = smooth_centre_line(pts_a, cfg.smooth_m, cfg.ds_m)
     if len(ss) < 2:
         return _degenerate(poly, pts_a[0], h, cfg, "too_short", (a, b))
     d = np.gradient(cen, ss, axis=0)

@@ -1,118 +1,130 @@
 """The one manoeuvre classifier: a corridor -> the command it carries out.
 
-Used by `perception.evaluate` (command accuracy) and by the planner's mode selection.
+Shared by the planner's mode selection (corridor_planner.modes imports it) and by
+`perception.evaluate` (command accuracy). perception never imports corridor_planner: the
+geometry both need (the centre-line march through a ground polygon) lives here and
+corridor_planner.corridor builds its corridors with the same march.
 
-A corridor's centre line is taken on the ground (ego frame, m): the contour is back-projected
-through the rig (points above the horizon or past `max_range_m` clipped along their ray), the
-polygon rasterised in a bird's-eye grid, and its cells binned in rings of distance from the ego;
-each ring's mean cell is a centre-line point, near to far. From the centre line:
-- end heading theta_e (rad, left +): direction over its last quarter;
-- end bearing alpha = atan2(y_e, x_e);
-- residual lateral offset r = y_e - L (1 - cos theta_e) / theta_e (what is left after the offset a
-  circular arc with the same end heading would have): a lane change shifts sideways and comes back
-  parallel, a curve does not.
-Intersection family (turn_left / turn_right / go_straight): by theta_e and alpha.
-Road family (follow_lane / change_lane_left / change_lane_right): by r.
+Frames and units: ego frame (ISO 8855: x forward, y left, yaw CCW positive), metres, degrees in
+the reported features. Commands (perception.commands): 0 turn_left, 1 turn_right, 2 go_straight,
+3 follow_lane, 4 change_lane_left, 5 change_lane_right.
+
+Pipeline for a contour (`classify_contour`): the normalized contour is back-projected through the
+rig onto the ground (`ground_polygon`: rays above the horizon or past `max_range_m` are clipped
+along their azimuth), the blind zone between the ego and the visible ground is filled, a centre
+line is marched from the ego along the direction of travel (`centre_line`, the planner's corridor
+march) and classified (`classify_centre_line`). The planner classifies the centre line of the
+corridor it already built (the same march, cut at the corridor's usable length).
+
+Features of a centre line over its first `eval_length_m`:
+- heading change dpsi: end heading (a chord over the last `end_window_m`) minus the start heading
+  (the ego's own heading, 0, when the line starts at the ego; else a chord over `start_window_m`);
+- lateral offset: offset of the end point from the line through the start along the mean of the
+  start and end headings (~0 for a constant-curvature bend or turn, ~a lane width for a completed
+  lane change); end bearing: direction of the end point seen from the start.
+Labels: |dpsi| >= turn_deg: a turn; a small net heading change with a lateral shift (and an S-shaped
+heading profile) a lane change; a small heading change: go_straight / follow_lane (by family).
+`compatible` lists every command the geometry allows (a straight corridor: go_straight and
+follow_lane; the tail of a turn: the turn; a lane change begun before the corridor starts: the lane
+change towards the side the ego points to).
 """
 from __future__ import annotations
 
+import argparse
+import json
 import math
+import sys
 from dataclasses import asdict, dataclass
 
-import cv2
 import numpy as np
 
 from perception.camera import CameraRig
-from perception.commands import COMMANDS, INTERSECTION_COMMANDS, command_name
+from perception.commands import COMMANDS, INTERSECTION_COMMANDS, MULTILANE_COMMANDS, command_name
 from perception.contour import to_pixels
+from perception.labels import EGO_LENGTH, EGO_WIDTH
+
+# families (context) -> the labels allowed. "road" and "multi_lane" are the same family.
+FAMILIES = {None: COMMANDS, "intersection": INTERSECTION_COMMANDS, "multi_lane": MULTILANE_COMMANDS,
+            "road": MULTILANE_COMMANDS}
+CONTEXTS = FAMILIES  # the planner's name
+
+# the bicycle's largest path curvature: sin(atan(0.5 tan(pi/4))) / (L/2) (DESIGN.md's model)
+KAPPA_MAX = float(np.sin(np.arctan(0.5)) / (EGO_LENGTH / 2))
 
 
 @dataclass(frozen=True)
 class ManoeuvreConfig:
+    """Thresholds of the classifier (metres, degrees) and of the contour -> centre-line step."""
+
+    eval_length_m: float = 40.0  # features are measured over the first this-many metres of path
+    end_window_m: float = 6.0  # end heading: chord over this length
+    start_window_m: float = 4.0  # start heading when the line does not start at the ego
+    ego_start_tol_m: float = 1.0  # a line starting this close to the ego starts at its heading (0)
+    min_length_m: float = 6.0  # shorter centre lines are unknown (command None, compatible with all)
+    turn_deg: float = 40.0  # |heading change| for a turn (primary label)
+    turn_min_deg: float = 10.0  # ... still compatible with a turn above this (the tail of a turn)
+    turn_bearing_deg: float = 15.0  # intersection family: |end bearing| beyond this is a turn
+    straight_max_deg: float = 20.0  # go_straight compatible below this
+    follow_max_deg: float = 45.0  # follow_lane compatible below this (roads curve)
+    lane_change_m: float = 1.5  # |lateral offset| for a lane change (primary label)
+    lane_change_min_m: float = 0.8  # ... still compatible with a lane change above this
+    lane_keep_max_m: float = 1.5  # go_straight / follow_lane compatible below this
+    lane_change_max_deg: float = 9.0  # lane changes have a small net heading change
+    lane_change_straight_deg: float = 3.0  # ... below this the heading profile is not checked
+    lane_change_overshoot_deg: float = 3.0  # ... else the heading must swing back by this much
+    lane_change_tail_deg: float = 16.0  # a lane change under way: the ego points up to this far off
+    # contour -> ground polygon -> centre line (classify_contour)
     max_range_m: float = 60.0
-    cell_m: float = 0.5
-    ring_m: float = 2.0
-    turn_heading_deg: float = 30.0
-    turn_bearing_deg: float = 15.0
-    lane_change_offset_m: float = 2.0
-    min_length_m: float = 4.0
+    densify_px: float = 2.0
+    march_step_m: float = 1.0
+    march_step_far_m: float = 2.0
+    march_far_from_m: float = 15.0
+    max_length_m: float = 120.0
+    max_half_width_m: float = 25.0
+    end_width_m: float = 0.6
+    smooth_m: float = 3.0
+    kappa_max: float = KAPPA_MAX
+    min_width_m: float = EGO_WIDTH - 0.1  # the line ends where the corridor gets narrower than this
 
     def to_dict(self) -> dict:
         return asdict(self)
 
 
-@dataclass
+@dataclass(frozen=True)
 class Manoeuvre:
-    command: str | None  # None: unusable corridor
-    end_heading_deg: float
-    end_bearing_deg: float
-    residual_offset_m: float
+    """Classification of one centre line.
+
+    command: the primary label (a command name), None when the corridor is unusable (reason says
+    why: too_short, bad_contour, ...); compatible: every command the geometry allows (all of the
+    family when unknown); heading_change_deg: end heading minus start heading (left +);
+    lateral_offset_m: see the module docstring (left +); end_bearing_deg: direction of the end point
+    from the start, relative to the start heading (left +); length_m: evaluated length;
+    centre_line: the (K, 2) ego-frame line classified (near to far).
+    """
+
+    command: str | None
+    compatible: tuple[str, ...]
+    heading_change_deg: float
+    lateral_offset_m: float
     length_m: float
-    centre_line: np.ndarray  # (K, 2) ego frame m, near to far
+    end_bearing_deg: float = float("nan")
     reason: str = "ok"
+    centre_line: np.ndarray | None = None
+
+    @property
+    def end_heading_deg(self) -> float:  # the former perception name
+        return self.heading_change_deg
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d.pop("centre_line")
+        return d
 
 
-def ground_polygon(contour: np.ndarray, rig: CameraRig, max_range_m: float = 60.0) -> np.ndarray:
-    """(N, 2) normalized contour in the rig image -> (N, 2) ego-frame ground points (m), rays past
-    the horizon or max range clipped to max range along their azimuth."""
-    px = to_pixels(np.asarray(contour, dtype=np.float64), rig.height, rig.width)
-    pts, _ = rig.backproject(px, max_range=max_range_m, clip=True)
-    return pts
-
-
-def centre_line(polygon_ego: np.ndarray, cfg: ManoeuvreConfig = ManoeuvreConfig()) -> np.ndarray:
-    """Ground polygon (M, 2) ego frame m -> centre line (K, 2), near to far (ring means)."""
-    R, c = cfg.max_range_m, cfg.cell_m
-    n = int(round(2 * R / c))
-    # grid: column = (x + R) / c, row = (y + R) / c
-    q = np.rint((np.asarray(polygon_ego) + R) / c * 16).astype(np.int32)
-    grid = np.zeros((n, n), np.uint8)
-    cv2.fillPoly(grid, [q], 1, lineType=cv2.LINE_8, shift=4)
-    rows, cols = np.nonzero(grid)
-    if len(rows) == 0:
-        return np.zeros((0, 2))
-    xy = np.stack([cols * c - R, rows * c - R], 1)
-    d = np.linalg.norm(xy, axis=1)
-    ring = np.floor(d / cfg.ring_m).astype(int)
-    out = []
-    for k in np.unique(ring):
-        out.append(xy[ring == k].mean(0))
-    return np.asarray(out)
-
-
-def classify_centre_line(line: np.ndarray, family: str, cfg: ManoeuvreConfig = ManoeuvreConfig()) -> Manoeuvre:
-    """Centre line (K, 2) ego frame m, near to far; family "intersection" or "road" -> Manoeuvre."""
-    if family not in ("intersection", "road"):
-        raise ValueError(f"unknown manoeuvre family {family!r}; expected 'intersection' or 'road'")
-    if len(line) < 3:
-        return Manoeuvre(None, math.nan, math.nan, math.nan, 0.0, line, "too_short")
-    seg = np.linalg.norm(np.diff(line, axis=0), axis=1)
-    L = float(seg.sum() + np.linalg.norm(line[0]))
-    if L < cfg.min_length_m:
-        return Manoeuvre(None, math.nan, math.nan, math.nan, L, line, "too_short")
-    tail = line[int(0.75 * (len(line) - 1)):]
-    if len(tail) < 2:
-        tail = line[-2:]
-    th = math.atan2(tail[-1, 1] - tail[0, 1], tail[-1, 0] - tail[0, 0])
-    xe, ye = line[-1]
-    alpha = math.atan2(ye, xe)
-    arc = L * (1 - math.cos(th)) / th if abs(th) > 1e-6 else 0.0
-    r = float(ye - arc)
-    if family == "intersection":
-        if math.degrees(th) > cfg.turn_heading_deg or math.degrees(alpha) > cfg.turn_bearing_deg:
-            cmd = "turn_left"
-        elif math.degrees(th) < -cfg.turn_heading_deg or math.degrees(alpha) < -cfg.turn_bearing_deg:
-            cmd = "turn_right"
-        else:
-            cmd = "go_straight"
-    else:
-        if r > cfg.lane_change_offset_m:
-            cmd = "change_lane_left"
-        elif r < -cfg.lane_change_offset_m:
-            cmd = "change_lane_right"
-        else:
-            cmd = "follow_lane"
-    return Manoeuvre(cmd, math.degrees(th), math.degrees(alpha), r, L, line)
+def _family(family):
+    if family not in FAMILIES:
+        raise ValueError(f"unknown manoeuvre family/context {family!r}; expected one of {list(FAMILIES)}")
+    return "multi_lane" if family == "road" else family
 
 
 def family_of(command_or_scenario: str | int) -> str:
@@ -124,10 +136,435 @@ def family_of(command_or_scenario: str | int) -> str:
     return "intersection" if command_name(command_or_scenario) in INTERSECTION_COMMANDS else "road"
 
 
-def classify_contour(contour: np.ndarray, rig: CameraRig, family: str,
+def _point_at(s: np.ndarray, pts: np.ndarray, q: float) -> np.ndarray:
+    return np.array([np.interp(q, s, pts[:, 0]), np.interp(q, s, pts[:, 1])])
+
+
+def classify_centre_line(line: np.ndarray, family: str | None = None,
+                         cfg: ManoeuvreConfig = ManoeuvreConfig()) -> Manoeuvre:
+    """Ego-frame centre line (S, 2), m, ordered along the direction of travel -> Manoeuvre.
+
+    family: None (all six commands), "intersection" (turn_left, turn_right, go_straight) or
+    "road" / "multi_lane" (follow_lane, change_lane_left, change_lane_right): restricts the labels.
+    Straight corridors are compatible with both go_straight and follow_lane (geometry alone cannot
+    tell them apart); the primary label then follows the family (follow_lane without one).
+    """
+    context = _family(family)
+    allowed = FAMILIES[context]
+    c = np.asarray(line, dtype=np.float64).reshape(-1, 2)
+    c = c[np.isfinite(c).all(1)]
+    if len(c) >= 2:
+        seg = np.linalg.norm(np.diff(c, axis=0), axis=1)
+        s = np.concatenate([[0.0], np.cumsum(seg)])
+    else:
+        s = np.zeros(len(c))
+    L = float(s[-1]) if len(s) else 0.0
+    if L < cfg.min_length_m:
+        return Manoeuvre(None, tuple(allowed), 0.0, 0.0, L, float("nan"), "too_short", c)
+    D = min(L, cfg.eval_length_m)
+    w = min(cfg.end_window_m, D / 2)
+    w0 = min(cfg.start_window_m, D / 2)
+    p0 = _point_at(s, c, 0.0)
+    q0, q1 = _point_at(s, c, D - w), _point_at(s, c, D)
+    if float(np.hypot(*p0)) <= cfg.ego_start_tol_m:
+        h0 = 0.0  # the line starts at the ego: the ego's own heading
+    else:
+        p1 = _point_at(s, c, w0)
+        h0 = math.atan2(p1[1] - p0[1], p1[0] - p0[0])
+    # headings along the path (unwrapped) so that turns beyond 180 deg stay signed
+    qs = np.linspace(0.0, D, max(3, int(D / 1.0) + 1))
+    pts = np.stack([np.interp(qs, s, c[:, 0]), np.interp(qs, s, c[:, 1])], 1)
+    hh = np.unwrap(np.arctan2(np.diff(pts[:, 1]), np.diff(pts[:, 0])))
+    h_end_chord = math.atan2(q1[1] - q0[1], q1[0] - q0[0])
+    h1 = hh[-1] + ((h_end_chord - hh[-1] + math.pi) % (2 * math.pi) - math.pi)
+    h0u = hh[0] + ((h0 - hh[0] + math.pi) % (2 * math.pi) - math.pi)
+    dpsi = h1 - h0u
+    mid = h0u + 0.5 * dpsi
+    d = q1 - p0
+    lateral = math.cos(mid) * d[1] - math.sin(mid) * d[0]
+    bearing = math.atan2(d[1], d[0]) - h0u
+    bearing = (bearing + math.pi) % (2 * math.pi) - math.pi
+    dd = abs(math.degrees(dpsi))
+    left_turn, lat_left = dpsi > 0, lateral > 0
+    # a lane change's heading swings out towards its side and comes back (or, half done, only
+    # comes back); the tail of a turn only keeps turning towards its side
+    sgn = 1.0 if lat_left else -1.0
+    overshoot = math.degrees(float(np.max(sgn * (hh - h0u))) - sgn * dpsi) if len(hh) else 0.0
+    s_shape = (sgn * dpsi <= 0) or dd < cfg.lane_change_straight_deg or overshoot >= cfg.lane_change_overshoot_deg
+    is_lc = abs(lateral) >= cfg.lane_change_min_m and dd < cfg.lane_change_max_deg and s_shape
+    comp = []
+    if dd >= cfg.turn_min_deg:
+        comp.append("turn_left" if left_turn else "turn_right")
+    if dd < cfg.straight_max_deg and abs(lateral) < cfg.lane_keep_max_m:
+        comp.append("go_straight")
+    if dd < cfg.follow_max_deg and abs(lateral) < cfg.lane_keep_max_m:
+        comp.append("follow_lane")
+    if is_lc:
+        comp.append("change_lane_left" if lat_left else "change_lane_right")
+    # a lane change under way when the corridor starts: the ego points towards the target lane and
+    # the corridor bends back to the road's direction (then runs straight); in the ego frame this
+    # looks like a gentle bend the other way, so it is only added to the compatible set
+    if 1.0 <= dd < cfg.lane_change_tail_deg:
+        tail = hh[int(0.6 * len(hh)):]
+        if len(tail) and float(np.max(np.abs(tail - h1))) < math.radians(3.0):
+            comp.append("change_lane_right" if left_turn else "change_lane_left")
+    bturn = context == "intersection" and abs(math.degrees(bearing)) >= cfg.turn_bearing_deg
+    if dd >= cfg.turn_deg:
+        primary = "turn_left" if left_turn else "turn_right"
+    elif bturn:
+        primary = "turn_left" if bearing > 0 else "turn_right"
+        comp.append(primary)
+    elif is_lc and abs(lateral) >= cfg.lane_change_m:
+        primary = "change_lane_left" if lat_left else "change_lane_right"
+    elif dd < cfg.straight_max_deg:
+        primary = "go_straight" if context == "intersection" else "follow_lane"
+    elif dd >= cfg.turn_min_deg and (context == "intersection" or sgn * dpsi > 0):
+        primary = "turn_left" if left_turn else "turn_right"
+    else:
+        primary = "follow_lane" if context != "intersection" else "go_straight"
+    comp_allowed = tuple(x for x in COMMANDS if x in comp and x in allowed)
+    if primary not in allowed:
+        primary = comp_allowed[0] if comp_allowed else allowed[0]
+    if primary not in comp_allowed:
+        comp_allowed = tuple(x for x in COMMANDS if x in comp_allowed or x == primary)
+    return Manoeuvre(primary, comp_allowed, math.degrees(dpsi), float(lateral), D, math.degrees(bearing), "ok", c)
+
+
+def classify_manoeuvre(centre: np.ndarray, context: str | None = None,
+                       cfg: ManoeuvreConfig = ManoeuvreConfig()) -> Manoeuvre:
+    """The planner's name for classify_centre_line(centre, family=context, cfg)."""
+    return classify_centre_line(centre, context, cfg)
+
+
+# ----------------------------------------------------------------------------------------------
+# centre-line geometry (shared with corridor_planner.corridor)
+class Caster:
+    """Casts single lines o + t n against a polygon's edges (a, b) (prepared once)."""
+
+    def __init__(self, a: np.ndarray, b: np.ndarray):
+        self.ax, self.ay = a[:, 0].copy(), a[:, 1].copy()
+        self.ex, self.ey = (b - a)[:, 0].copy(), (b - a)[:, 1].copy()
+
+    def __call__(self, o: np.ndarray, n: np.ndarray, max_t: float):
+        """-> (t_minus, t_plus, inside): the nearest crossings below/above t = 0 (clipped to
+        +-max_t) and whether o is inside (odd number of crossings for t > 0)."""
+        nx, ny = float(n[0]), float(n[1])
+        aox = self.ax - float(o[0])
+        aoy = self.ay - float(o[1])
+        den = nx * self.ey - ny * self.ex
+        ok = np.abs(den) > 1e-12
+        den = np.where(ok, den, 1.0)
+        t = (aox * self.ey - aoy * self.ex) / den
+        u = (aox * ny - aoy * nx) / den
+        hit = ok & (u >= 0.0) & (u < 1.0)
+        th = t[hit]
+        pos = th[th > 0]
+        neg = th[th <= 0]
+        tp = min(float(pos.min()), max_t) if len(pos) else max_t
+        tm = max(float(neg.max()), -max_t) if len(neg) else -max_t
+        return tm, tp, (len(pos) % 2) == 1
+
+
+def smooth_polyline(pts: np.ndarray, window: int) -> np.ndarray:
+    """Moving average along a polyline (K, 2), first point fixed, window shrinking at the ends."""
+    if window <= 1 or len(pts) < 3:
+        return pts
+    half = window // 2
+    c = np.concatenate([np.zeros((1, 2)), np.cumsum(pts, 0)], 0)
+    idx = np.arange(len(pts))
+    h = np.minimum(half, np.minimum(idx, len(pts) - 1 - idx))
+    out = (c[idx + h + 1] - c[idx - h]) / (2 * h + 1)[:, None]
+    out[0] = pts[0]
+    return out
+
+
+def resample_polyline(pts: np.ndarray, ds: float) -> tuple[np.ndarray, np.ndarray]:
+    """Polyline (K, 2) -> (s (S,), points (S, 2)) every ds metres of arc length (last point kept)."""
+    seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+    keep = np.concatenate([[True], seg > 1e-9])
+    pts = pts[keep]
+    cum = np.concatenate([[0.0], np.cumsum(seg[seg > 1e-9])])
+    if cum[-1] <= 0:
+        return np.zeros(1), pts[:1]
+    s = np.arange(0.0, cum[-1], ds)
+    if cum[-1] - s[-1] > 1e-6:
+        s = np.append(s, cum[-1])
+    return s, np.stack([np.interp(s, cum, pts[:, 0]), np.interp(s, cum, pts[:, 1])], 1)
+
+
+def march_centre_line(a: np.ndarray, b: np.ndarray, start=(0.0, 0.0, 0.0), *, step_m: float = 1.0,
+                      step_far_m: float = 2.0, far_from_m: float = 15.0, max_length_m: float = 120.0,
+                      max_half_width_m: float = 25.0, end_width_m: float = 0.6,
+                      kappa_max: float = KAPPA_MAX) -> tuple[np.ndarray | None, float]:
+    """March a centre line through the polygon with edges (a, b) from `start` (x, y, yaw).
+
+    At each step a cross-section perpendicular to the current heading is cast one step ahead; its
+    midpoint is the next point (heading changes limited by kappa_max). The march ends where the
+    cross-section leaves the polygon or gets narrower than end_width_m; the last point is then
+    continued straight to the boundary. Returns (points (K, 2) start first, end heading) or
+    (None, yaw) when the start is outside the polygon.
+    """
+    p = np.array(start[:2], dtype=np.float64)
+    h = float(start[2])
+    W = max_half_width_m
+    cast = Caster(a, b)
+    if not cast(p, np.array([-np.sin(h), np.cos(h)]), W)[2]:
+        return None, h
+    pts = [p.copy()]
+    s = 0.0
+    end_extra = 0.0
+    while s < max_length_m:
+        step = step_m if s < far_from_m else step_far_m
+        max_dh = kappa_max * step * 1.5
+        dirv = np.array([np.cos(h), np.sin(h)])
+        n = np.array([-dirv[1], dirv[0]])
+        q = p + step * dirv
+        tm, tp, inside = cast(q, n, W)
+        if not inside or tp - tm < end_width_m or tm <= -W + 1e-9 or tp >= W - 1e-9:
+            _, tf, _ = cast(p, dirv, 2 * step)  # far end: straight ahead to the boundary
+            end_extra = float(min(tf, step))
+            break
+        mid = q + 0.5 * (tm + tp) * n
+        hn = float(np.arctan2(mid[1] - p[1], mid[0] - p[0]))
+        dh = (hn - h + np.pi) % (2 * np.pi) - np.pi
+        if abs(dh) <= max_dh:
+            h, p = hn, mid
+        else:
+            h = h + float(np.clip(dh, -max_dh, max_dh))
+            p = p + step * np.array([np.cos(h), np.sin(h)])
+        s += float(np.linalg.norm(pts[-1] - p))
+        pts.append(p.copy())
+    pts_a = np.asarray(pts)
+    if len(pts_a) >= 2 and end_extra > 1e-6:
+        last_dir = pts_a[-1] - pts_a[-2]
+        last_dir /= max(np.linalg.norm(last_dir), 1e-9)
+        pts_a = np.vstack([pts_a, pts_a[-1] + end_extra * last_dir])
+    elif len(pts_a) == 1 and end_extra > 1e-6:
+        pts_a = np.vstack([pts_a, pts_a[-1] + end_extra * np.array([np.cos(h), np.sin(h)])])
+    return pts_a, h
+
+
+def smooth_centre_line(pts: np.ndarray, smooth_m: float, ds_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Raw march points -> (s (S,), centre (S, 2)): resampled every metre, moving-average smoothed
+    over smooth_m (first point fixed), resampled every ds_m."""
+    _, even = resample_polyline(pts, 1.0)
+    sm = smooth_polyline(even, int(round(smooth_m / 1.0)) | 1)
+    return resample_polyline(sm, ds_m)
+
+
+def _edges(poly) -> tuple[np.ndarray, np.ndarray]:
+    rings = [np.asarray(poly.exterior.coords)] + [np.asarray(r.coords) for r in poly.interiors]
+    return (np.concatenate([r[:-1] for r in rings], 0), np.concatenate([r[1:] for r in rings], 0))
+
+
+def _nearest_part(geom, point=(0.0, 0.0)):
+    import shapely
+    from shapely.geometry import Polygon
+
+    parts = [g for g in shapely.get_parts(geom) if isinstance(g, Polygon) and not g.is_empty]
+    if not parts:
+        return None
+    pt = shapely.points(point)
+    return min(parts, key=lambda g: (round(float(g.distance(pt)), 6), -g.area))
+
+
+def ground_polygon(contour: np.ndarray, rig: CameraRig, max_range_m: float = 60.0,
+                   densify_px: float = 2.0, dilate_px: float = 0.5):
+    """(N, 2) normalized contour in the rig image -> shapely Polygon on the ground (ego frame, m;
+    None when unusable): in pixels the outline is repaired and grown by dilate_px (the contour
+    runs through the centres of the boundary pixels) and densified to densify_px (so that it
+    follows seams and the horizon); rays past the horizon or max range are clipped to max range
+    along their azimuth (the planner's back-projection does the same, with more checks)."""
+    import shapely
+    from shapely.geometry import Polygon
+
+    px = to_pixels(np.asarray(contour, dtype=np.float64), rig.height, rig.width)
+    pp = Polygon(px)
+    if dilate_px > 0:
+        pp = pp.buffer(dilate_px, join_style="mitre", mitre_limit=2.0)
+    elif not pp.is_valid:
+        pp = shapely.make_valid(pp)
+    pp = _nearest_part(pp, ((rig.width - 1) / 2.0, rig.height - 1.0))
+    if pp is None:
+        return None
+    ring = np.asarray(shapely.geometry.polygon.orient(pp, 1.0).exterior.coords)[:-1]
+    if densify_px > 0 and len(ring) >= 2:
+        nxt = np.roll(ring, -1, axis=0)
+        n = np.maximum(1, np.ceil(np.linalg.norm(nxt - ring, axis=1) / densify_px).astype(int))
+        idx = np.repeat(np.arange(len(ring)), n)
+        frac = (np.arange(int(n.sum())) - (np.cumsum(n) - n)[idx]) / n[idx]
+        ring = ring[idx] + frac[:, None] * (nxt[idx] - ring[idx])
+    ring[:, 0] = np.clip(ring[:, 0], -0.5, rig.width - 0.5)
+    ring[:, 1] = np.clip(ring[:, 1], -0.5, rig.height - 0.5)
+    pts, valid = rig.backproject(ring, max_range=max_range_m, clip=True)
+    pts = pts[np.isfinite(pts).all(1)]
+    if not valid.any() or len(pts) < 3:
+        return None
+    g = Polygon(pts)
+    if not g.is_valid:
+        g = _nearest_part(shapely.make_valid(g))
+    return g
+
+
+def cast_cross_sections(a: np.ndarray, b: np.ndarray, origins: np.ndarray, normals: np.ndarray,
+                        max_t: float = 1e3) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Intersect lines o + t n with the edges (a, b) of a polygon.
+
+    origins, normals: (S, 2). Returns (t_minus (S,), t_plus (S,), inside (S,)): the nearest
+    boundary crossings below and above t = 0 (clipped to +-max_t) and whether o is inside
+    (odd number of crossings for t > 0).
+    """
+    o = origins[:, None, :]
+    n = normals[:, None, :]
+    e = (b - a)[None]
+    ao = a[None] - o
+    den = n[..., 0] * e[..., 1] - n[..., 1] * e[..., 0]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = (ao[..., 0] * e[..., 1] - ao[..., 1] * e[..., 0]) / den
+        u = (ao[..., 0] * n[..., 1] - ao[..., 1] * n[..., 0]) / den
+    hit = (np.abs(den) > 1e-12) & (u >= 0.0) & (u < 1.0)
+    tp = np.where(hit & (t > 0), t, np.inf).min(1)
+    tm = np.where(hit & (t <= 0), t, -np.inf).max(1)
+    inside = (np.count_nonzero(hit & (t > 0), axis=1) % 2) == 1
+    return np.clip(tm, -max_t, 0.0), np.clip(tp, 0.0, max_t), inside
+
+
+def centre_line(polygon_ego, cfg: ManoeuvreConfig = ManoeuvreConfig()) -> np.ndarray:
+    """Ground polygon ((M, 2) or shapely, ego frame m) -> centre line (K, 2), near to far, marched
+    from the ego along +x (the planner's corridor march). The unseen ground between the ego's
+    footprint and the polygon (the blind zone in front of the bumper) is filled first. Empty
+    (0, 2) when the polygon does not reach the ego."""
+    import shapely
+    from shapely.geometry import Polygon, box
+
+    poly = polygon_ego if isinstance(polygon_ego, shapely.Geometry) else Polygon(np.asarray(polygon_ego))
+    if not poly.is_valid:
+        poly = shapely.make_valid(poly)
+    poly = _nearest_part(poly)
+    if poly is None or poly.area < 1e-3:
+        return np.zeros((0, 2))
+    x_blind = -math.inf  # the filled blind zone reaches up to here (no width check there)
+    if not poly.contains(shapely.points(0.0, 0.0)):
+        foot = box(-EGO_LENGTH / 2, -EGO_WIDTH / 2 - 0.1, EGO_LENGTH / 2, EGO_WIDTH / 2 + 0.1)
+        x0 = poly.bounds[0]
+        x_blind = x0 + 1.0
+        band = poly.intersection(box(x0 - 1.0, -1e4, x0 + 1.0, 1e4))
+        poly = _nearest_part(shapely.make_valid(shapely.union(poly, shapely.union(foot, band).convex_hull)))
+        if poly is None:
+            return np.zeros((0, 2))
+    a, b = _edges(poly)
+    pts, _ = march_centre_line(a, b, (0.0, 0.0, 0.0), step_m=cfg.march_step_m, step_far_m=cfg.march_step_far_m,
+                               far_from_m=cfg.march_far_from_m, max_length_m=cfg.max_length_m,
+                               max_half_width_m=cfg.max_half_width_m, end_width_m=cfg.end_width_m,
+                               kappa_max=cfg.kappa_max)
+    if pts is None or len(pts) < 2:
+        return np.zeros((0, 2))
+    ss, cen = smooth_centre_line(pts, cfg.smooth_m, 0.5)
+    if cfg.min_width_m > 0 and len(ss) >= 2:
+        # cut where the corridor first gets narrower than the car (the planner's usable length)
+        d = np.gradient(cen, ss, axis=0)
+        hd = np.arctan2(d[:, 1], d[:, 0])
+        lo, hi, ins = cast_cross_sections(a, b, cen, np.stack([-np.sin(hd), np.cos(hd)], 1), cfg.max_half_width_m)
+        out = ~ins & ~np.append(ins[1:], False)  # outside at two sections in a row (one may graze an edge)
+        narrow = (ins & (hi - lo < cfg.min_width_m)) | out
+        narrow[0] = False
+        narrow[cen[:, 0] < x_blind] = False
+        if narrow.any():
+            cen = cen[:max(int(np.argmax(narrow)), 1)]
+    return cen
+
+
+def classify_contour(contour: np.ndarray, rig: CameraRig, family: str | None,
                      cfg: ManoeuvreConfig = ManoeuvreConfig()) -> Manoeuvre:
-    """Normalized contour (N, 2) in the rig image -> Manoeuvre (see module docstring)."""
+    """Normalized contour (N, 2) in the rig image -> Manoeuvre (see the module docstring).
+    A NaN or malformed contour gives command None with reason "bad_contour"."""
+    fam = _family(family)
     c = np.asarray(contour, dtype=np.float64)
-    if c.ndim != 2 or c.shape[1] != 2 or not np.isfinite(c).all():
-        return Manoeuvre(None, math.nan, math.nan, math.nan, 0.0, np.zeros((0, 2)), "bad_contour")
-    return classify_centre_line(centre_line(ground_polygon(c, rig, cfg.max_range_m), cfg), family, cfg)
+    if c.ndim != 2 or c.shape[1] != 2 or len(c) < 3 or not np.isfinite(c).all():
+        return Manoeuvre(None, FAMILIES[fam], 0.0, 0.0, 0.0, float("nan"), "bad_contour", np.zeros((0, 2)))
+    try:
+        g = ground_polygon(c, rig, cfg.max_range_m, cfg.densify_px)
+        if g is None:
+            return Manoeuvre(None, FAMILIES[fam], 0.0, 0.0, 0.0, float("nan"), "no_ground_polygon", np.zeros((0, 2)))
+        line = centre_line(g, cfg)
+    except Exception as e:  # a pathological sample must not stop an evaluation
+        return Manoeuvre(None, FAMILIES[fam], 0.0, 0.0, 0.0, float("nan"), f"error:{type(e).__name__}",
+                         np.zeros((0, 2)))
+    return classify_centre_line(line, fam, cfg)
+
+
+# ----------------------------------------------------------------------------------------------
+def _visible(cmd: str, ego_pose: np.ndarray, future: np.ndarray, road_yaw: float, reach_m: float) -> bool | None:
+    """Whether the logged manoeuvre lies within the label's reach (the first reach_m of the future
+    path): a turn whose heading change there is >= 30 deg, a lane change whose lateral displacement
+    across the road (road_yaw: the episode's initial heading; straight multi-lane roads) is >= 1.5 m.
+    None for follow_lane / go_straight (always visible)."""
+    if cmd in ("go_straight", "follow_lane"):
+        return None
+    p = np.vstack([ego_pose[None], future])
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p[:, :2], axis=0), axis=1))])
+    p = p[s <= reach_m]
+    if cmd.startswith("turn"):
+        dyaw = np.unwrap(p[:, 2]) - p[0, 2]
+        return bool(np.abs(dyaw).max() >= math.radians(30.0))
+    n = np.array([-math.sin(road_yaw), math.cos(road_yaw)])
+    return bool(np.abs((p[:, :2] - p[0, :2]) @ n).max() >= 1.5)
+
+
+def label_confusion(data_dir, max_episodes: int | None = None, cfg: ManoeuvreConfig = ManoeuvreConfig(),
+                    reach_m: float = 45.0) -> dict:
+    """Confusion of the label contours' manoeuvres (classify_contour, family from the command)
+    vs the logged commands over a dataset folder (perception.data format).
+
+    confusion[command][label]: counts ("none": unusable label); split into "visible" /
+    "not_visible" by whether the logged future poses carry the manoeuvre out within the label's
+    reach (see _visible: early frames of a turn or a lane change legitimately look straight).
+    """
+    from pathlib import Path
+
+    files = sorted(Path(data_dir).glob("ep_*.npz"))[:max_episodes]
+    keys = ("all", "visible", "not_visible")
+    conf = {k: {c: {} for c in COMMANDS} for k in keys}
+    for f in files:
+        with np.load(f, allow_pickle=False) as z:
+            meta = json.loads(str(z["meta"]))
+            rig = CameraRig.from_dict(meta["rig"])
+            pose, fut = z["ego_pose"], z["future_pose"]
+            for t in np.nonzero(z["valid"])[0]:
+                cmd = COMMANDS[int(z["command"][t])]
+                p = classify_contour(z["contour"][t], rig, family_of(cmd), cfg).command or "none"
+                vis = _visible(cmd, pose[t], fut[t], float(pose[0, 2]), reach_m)
+                for k in ("all", None if vis is None else ("visible" if vis else "not_visible")):
+                    if k is not None:
+                        conf[k][cmd][p] = conf[k][cmd].get(p, 0) + 1
+                if vis is None:
+                    conf["visible"][cmd][p] = conf["visible"][cmd].get(p, 0) + 1
+    out = {"episodes": len(files), "reach_m": reach_m}
+    for k in keys:
+        n = sum(sum(v.values()) for v in conf[k].values())
+        hits = sum(v.get(c, 0) for c, v in conf[k].items())
+        out[k] = {"frames": n, "agreement": hits / n if n else float("nan"),
+                  "per_command": {c: {"frames": sum(v.values()), "recall": v.get(c, 0) / max(1, sum(v.values()))}
+                                  for c, v in conf[k].items() if v},
+                  "confusion": {c: v for c, v in conf[k].items() if v}}
+    out["config"] = cfg.to_dict()
+    return out
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description="Confusion of label manoeuvres vs commands on a dataset "
+                                 "(python -m perception.manoeuvre --data DIR): prints one JSON object.")
+    ap.add_argument("--data", required=True)
+    ap.add_argument("--max-episodes", type=int, default=None)
+    ap.add_argument("--out", default=None, help="also write the JSON here")
+    args = ap.parse_args(argv)
+    res = label_confusion(args.data, args.max_episodes)
+    text = json.dumps(res)
+    if args.out:
+        with open(args.out, "w") as fh:
+            fh.write(json.dumps(res, indent=2) + "\n")
+    print(text)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

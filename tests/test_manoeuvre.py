@@ -1,0 +1,145 @@
+"""perception.manoeuvre: the one manoeuvre classifier (planner mode selection + evaluation)."""
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from perception.camera import default_rig
+from perception.labels import make_label
+from perception.manoeuvre import (ManoeuvreConfig, centre_line, classify_centre_line, classify_contour,
+                                  family_of, ground_polygon)
+
+
+def path(kind: str, length: float = 50.0, step: float = 0.25) -> np.ndarray:
+    """(K, 3) ego-frame poses (x, y, yaw) along a synthetic path from the origin heading +x."""
+    s = np.arange(0.0, length + 1e-9, step)
+    if kind == "straight":
+        return np.stack([s, 0 * s, 0 * s], 1)
+    if kind in ("turn_left", "turn_right"):  # 5 m straight, a quarter circle of 15 m, straight
+        sg, R, lead = (1.0 if kind == "turn_left" else -1.0), 15.0, 5.0
+        th = np.clip((s - lead) / R, 0.0, math.pi / 2)
+        rest = np.maximum(s - lead - R * math.pi / 2, 0.0)
+        x = np.where(s <= lead, s, lead + R * np.sin(th))
+        y = sg * np.where(s <= lead, 0.0, R * (1 - np.cos(th)) + rest)
+        return np.stack([x, y, sg * th], 1)
+    if kind in ("change_lane_left", "change_lane_right"):  # cosine profile, 4 m over 30 m
+        sg = 1.0 if kind == "change_lane_left" else -1.0
+        u = np.clip((s - 5.0) / 30.0, 0.0, 1.0)
+        y = sg * 2.0 * (1 - np.cos(math.pi * u))
+        dy = sg * 2.0 * math.pi / 30.0 * np.sin(math.pi * u) * ((u > 0) & (u < 1))
+        return np.stack([s, y, np.arctan(dy)], 1)
+    if kind == "gentle_curve":  # a road bending left with a 150 m radius (19 deg over 50 m)
+        th = s / 150.0
+        return np.stack([150.0 * np.sin(th), 150.0 * (1 - np.cos(th)), th], 1)
+    if kind == "lane_change_left_under_way":  # the ego points 8 deg left, the road bends back
+        th0 = math.radians(8.0)
+        u = np.clip(s / 20.0, 0.0, 1.0)
+        yaw = th0 * np.cos(0.5 * math.pi * u)  # heading returns to the road's (-8 deg) smoothly
+        x = np.concatenate([[0.0], np.cumsum(np.cos(yaw[:-1]) * step)])
+        y = np.concatenate([[0.0], np.cumsum(np.sin(yaw[:-1]) * step)])
+        c, sn = math.cos(th0), math.sin(th0)  # road frame -> ego frame (the ego points th0 left)
+        return np.stack([c * x + sn * y, -sn * x + c * y, yaw - th0], 1)
+    raise ValueError(kind)
+
+
+CASES = [("straight", "follow_lane", "go_straight"), ("turn_left", "turn_left", "turn_left"),
+         ("turn_right", "turn_right", "turn_right"), ("change_lane_left", "change_lane_left", "go_straight"),
+         ("change_lane_right", "change_lane_right", "go_straight"), ("gentle_curve", "follow_lane", "go_straight")]
+
+
+@pytest.mark.parametrize("kind,road,intersection", CASES)
+def test_centre_lines(kind, road, intersection):
+    line = path(kind)[:, :2]
+    m = classify_centre_line(line)  # no family: all six labels
+    assert m.command == road and road in m.compatible and m.reason == "ok"
+    if not kind.startswith("turn"):
+        assert classify_centre_line(line, "road").command == road
+        assert classify_centre_line(line, "multi_lane").command == road  # the planner's name of the family
+    else:
+        assert classify_centre_line(line, "road").command == "follow_lane"  # the family has no turns
+    if kind in ("turn_left", "turn_right"):
+        assert abs(abs(m.heading_change_deg) - 90.0) < 5.0 and np.sign(m.heading_change_deg) == (1 if kind == "turn_left" else -1)
+        assert classify_centre_line(line, "intersection").command == intersection
+    elif kind.startswith("change_lane"):
+        assert abs(abs(m.lateral_offset_m) - 4.0) < 0.5 and abs(m.heading_change_deg) < 5.0
+        assert not any(c.startswith("turn") for c in m.compatible)
+    else:
+        assert not any(c.startswith("change_lane") for c in m.compatible)
+        if kind == "straight":
+            assert not any(c.startswith("turn") for c in m.compatible)
+        assert classify_centre_line(line, "intersection").command == "go_straight"
+
+
+def test_lane_change_under_way_is_compatible_not_primary():
+    """Mid lane change the ego points towards the target lane: the corridor bends back to the road's
+    direction. Geometrically a gentle bend the other way; it must not be refused for the lane change."""
+    m = classify_centre_line(path("lane_change_left_under_way")[:, :2], "road")
+    assert m.heading_change_deg < -5.0
+    assert m.command == "follow_lane" and "change_lane_left" in m.compatible
+    assert "change_lane_right" not in m.compatible
+
+
+def test_unknown_and_bad_inputs():
+    m = classify_centre_line(np.array([[0.0, 0.0], [2.0, 0.0]]), "road")
+    assert m.command is None and m.reason == "too_short" and set(m.compatible) == {
+        "follow_lane", "change_lane_left", "change_lane_right"}
+    assert classify_centre_line(np.zeros((0, 2))).length_m == 0.0
+    assert len(classify_centre_line(np.zeros((0, 2))).compatible) == 6
+    with pytest.raises(ValueError, match="family"):
+        classify_centre_line(path("straight")[:, :2], "roundabout")
+    rig = default_rig()
+    m = classify_contour(np.full((50, 2), np.nan), rig, "road")
+    assert m.command is None and m.reason == "bad_contour"
+    sky = np.stack([np.linspace(-0.9, 0.9, 50), np.full(50, -0.95)], 1)  # a line above the horizon
+    assert classify_contour(sky, rig, "intersection").command is None
+
+
+def test_family_of():
+    assert family_of("turn_left") == "intersection" and family_of(2) == "intersection"
+    assert family_of("change_lane_left") == "road" and family_of("follow_lane") == "road"
+    assert family_of("intersection") == "intersection" and family_of("curved_road") == "road"
+
+
+@pytest.fixture(scope="module")
+def label_contours():
+    """Label contours (the paper's labels) of a vehicle at 12 m/s driving each synthetic path."""
+    rig = default_rig()
+    out = {}
+    for kind, _, _ in CASES:
+        P = path(kind, 60.0, 0.05)
+        s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(P[:, :2], axis=0), axis=1))])
+        q = 12.0 * 0.1 * np.arange(1, 41)
+        fut = np.stack([np.interp(q, s, P[:, i]) for i in range(3)], 1)
+        lab = make_label(rig, fut, np.zeros((0, 4, 2)), np.zeros((rig.height, rig.width), bool), 0.1)
+        assert lab.valid
+        out[kind] = lab.contour
+    return rig, out
+
+
+@pytest.mark.parametrize("kind,road,intersection", CASES)
+def test_label_contours(label_contours, kind, road, intersection):
+    """Contour -> ground polygon -> centre line -> label, on the labels' own rasterised contours."""
+    rig, cs = label_contours
+    fam = "intersection" if kind.startswith("turn") else "road"
+    want = intersection if fam == "intersection" else road
+    m = classify_contour(cs[kind], rig, fam)
+    assert m.command == want, (kind, m)
+    assert m.centre_line is not None and len(m.centre_line) > 10 and np.allclose(m.centre_line[0], 0.0)
+    g = ground_polygon(cs[kind], rig)
+    assert g is not None and g.area > 20.0
+    assert len(centre_line(g, ManoeuvreConfig())) == len(m.centre_line)
+
+
+def test_the_planner_uses_this_classifier():
+    import corridor_planner.modes as modes
+    import corridor_planner.planner as planner
+    import perception.manoeuvre as pm
+
+    assert modes.classify_manoeuvre is pm.classify_manoeuvre and planner.classify_manoeuvre is pm.classify_manoeuvre
+    assert modes.Manoeuvre is pm.Manoeuvre and modes.ManoeuvreConfig is pm.ManoeuvreConfig
+    # perception never imports corridor_planner
+    code = ("import sys, perception.manoeuvre, perception.evaluate; "
+            "bad = [m for m in sys.modules if m.split('.')[0] == 'corridor_planner']; assert not bad, bad")
+    subprocess.run([sys.executable, "-c", code], check=True)
