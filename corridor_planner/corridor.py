@@ -200,6 +200,69 @@ class Corridor:
             best_e = np.where(better, e, best_e)
         return best_s, best_e
 
+    def fields(self) -> tuple[np.ndarray, np.ndarray]:
+        """(S, 6) samples of (centre x, centre y, heading, curvature, lo, hi) and (S-1, 6) their
+        slopes per metre (cached): the data of `interp_fields`."""
+        cache = self.__dict__.get("_fields_cache")
+        if cache is None:
+            M = np.stack([self.centre[:, 0], self.centre[:, 1], self.heading, self.curvature, self.lo, self.hi], 1)
+            ds = np.maximum(np.diff(self.s), 1e-12)
+            cache = (M, np.diff(M, axis=0) / ds[:, None])
+            self.__dict__["_fields_cache"] = cache
+        return cache
+
+    def interp_fields(self, s: np.ndarray) -> np.ndarray:
+        """(N,) arc lengths (clamped to [s[0], s[-1]]) -> (N, 6) centre x, y, heading, curvature, lo,
+        hi by linear interpolation (np.interp semantics, all fields at once)."""
+        M, D = self.fields()
+        sc = np.minimum(np.maximum(s, self.s[0]), self.s[-1])
+        i = np.minimum(np.maximum(np.searchsorted(self.s, sc, side="right") - 1, 0), len(self.s) - 2)
+        return M[i] + (sc - self.s[i])[:, None] * D[i]
+
+    def project_local(self, points: np.ndarray, s0: np.ndarray, iters: int = 24,
+                      k: int = 1) -> tuple[np.ndarray, np.ndarray]:
+        """Like `project`, from an estimate s0 (N,) of each point's arc length: the foot point is
+        searched on the 2k+1 segments around s0, and again around the new foot while it lies on the
+        first or last of them (at most `iters` passes), so it follows the centre line from the
+        estimate to the nearest local foot point. Beyond the ends s is extrapolated along the end
+        tangents."""
+        p = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+        C, S = self.centre, self.s
+        nS = len(S)
+        segs = self.__dict__.get("_seg_cache")
+        if segs is None:
+            D = np.diff(C, axis=0)
+            segs = self.__dict__["_seg_cache"] = (D, np.maximum((D * D).sum(1), 1e-12))
+        D, L2s = segs
+        s_out = np.asarray(s0, dtype=np.float64).reshape(-1).copy()
+        e_out = np.zeros(len(p))
+        todo = np.arange(len(p))
+        offs = np.arange(-k, k + 1)
+        for _ in range(max(1, iters)):
+            pp = p[todo]
+            i = np.minimum(np.maximum(np.searchsorted(S, s_out[todo], side="right") - 1, 0), nS - 2)
+            cand = np.minimum(np.maximum(i[:, None] + offs, 0), nS - 2)  # (N, 2k+1)
+            a = C[cand]
+            d = D[cand]
+            L2 = L2s[cand]
+            r = pp[:, None, :] - a
+            t = (r[..., 0] * d[..., 0] + r[..., 1] * d[..., 1]) / L2
+            t = np.maximum(np.minimum(t, np.where(cand == nS - 2, np.inf, 1.0)), np.where(cand == 0, -np.inf, 0.0))
+            qx = r[..., 0] - t * d[..., 0]
+            qy = r[..., 1] - t * d[..., 1]
+            j = np.argmin(qx * qx + qy * qy, axis=1)
+            ar = np.arange(len(pp))
+            cj = cand[ar, j]
+            seg = np.sqrt(L2[ar, j])
+            s_out[todo] = S[cj] + t[ar, j] * seg
+            dj, rj = d[ar, j], r[ar, j]
+            e_out[todo] = (dj[:, 0] * rj[:, 1] - dj[:, 1] * rj[:, 0]) / seg
+            edge = ((cj == i - k) & (cj > 0)) | ((cj == i + k) & (cj < nS - 2))
+            if not edge.any():
+                break
+            todo = todo[edge]
+        return s_out, e_out
+
     def contains(self, points: np.ndarray) -> np.ndarray:
         p = np.asarray(points, dtype=np.float64).reshape(-1, 2)
         return shapely.contains_xy(self.polygon, p[:, 0], p[:, 1])

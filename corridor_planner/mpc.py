@@ -95,6 +95,11 @@ class MPCConfig:
     sqp_iters_warm: int = 1
     sqp_extra_iters: int = 1  # more iterations when the rollout leaves the corridor
     violation_tol_m: float = 0.01  # footprint depth outside the polygon counted as a violation
+    verify_iters: int = 2  # re-solves with the offending body points' bounds tightened
+    verify_stop_iters: int = 2  # then re-solves with the stop line before the first offending stage
+    verify_margin_m: float = 0.02  # tightening beyond the measured depth
+    verify_slack_m: float = 0.03  # ... only where the QP planned at most this much slack there
+    verify_stop_back_m: float = 0.5  # the moved stop line keeps the centre this far before that stage
     relinearize_on_rollout: bool = True  # linearise around the rollout of the last controls
     trust_a: float = 3.0  # trust region of one SQP step on a (m/s^2); <= 0: none
     trust_delta: float = 0.1  # ... and on delta (rad)
@@ -162,6 +167,22 @@ def rollout(x0: np.ndarray, controls: np.ndarray, dt: float, L: float = EGO_LENG
     return np.array(out)
 
 
+def rollout_clamped(x0: np.ndarray, controls: np.ndarray, dt: float, L: float = EGO_LENGTH):
+    """Like rollout, but a deceleration that would make the speed negative within a stage is cut
+    to stop exactly (the vehicle brakes to a standstill, it does not reverse). Returns
+    (states (T+1, 4), controls (T, 2) as applied)."""
+    U = np.array(controls, dtype=np.float64)
+    v = float(x0[3])
+    a = U[:, 0]
+    # v_{k+1} = v_k + dt a_k exactly (RK4 of v' = a): clamp sequentially
+    if len(a) and v + dt * float(np.min(np.cumsum(a))) < 0.0:
+        for k in range(len(U)):
+            if v + dt * a[k] < 0.0:
+                a[k] = -v / dt
+            v = v + dt * a[k]
+    return rollout(x0, U, dt, L), U
+
+
 def _f_jac(x, u, L):
     psi, v = x[:, 2], x[:, 3]
     td = np.tan(u[:, 1])
@@ -205,6 +226,71 @@ def linearize(xbar: np.ndarray, ubar: np.ndarray, dt: float, L: float = EGO_LENG
     B = h / 6.0 * (dk1u + 2 * dk2u + 2 * dk3u + dk4u)
     c = F - np.einsum("kij,kj->ki", A, xbar) - np.einsum("kij,kj->ki", B, ubar)
     return A, B, c
+
+
+def linearize_fast(xbar: np.ndarray, ubar: np.ndarray, dt: float, L: float = EGO_LENGTH):
+    """linearize() exploiting the model's structure (only yaw and speed enter the dynamics):
+    -> (A (T, 4, 4), B (T, 4, 2), F (T, 4)) with F the RK4 step at (xbar, ubar) (the affine term
+    of linearize() is F - A xbar - B ubar)."""
+    h = dt
+    n = len(xbar)
+    psi, v = xbar[:, 2], xbar[:, 3]
+    a, d = ubar[:, 0], ubar[:, 1]
+    td = np.tan(d)
+    beta = np.arctan(0.5 * td)
+    dbeta = 0.5 * (1.0 + td * td) / (1.0 + 0.25 * td * td)
+    kk = 2.0 / L
+    sbk, cbk = np.sin(beta) * kk, np.cos(beta) * kk
+    # derivatives are 4-vectors over (psi, v, a, delta), stored as (T, 4)
+    e_d = np.zeros((n, 4))
+    e_d[:, 3] = dbeta
+    w = (1.0, 2.0, 2.0, 1.0)
+    cs = (0.0, 0.5 * h, 0.5 * h, h)
+    Fx = np.zeros(n)
+    Fy = np.zeros(n)
+    Fp = np.zeros(n)
+    dFx = np.zeros((n, 4))
+    dFy = np.zeros((n, 4))
+    dFp = np.zeros((n, 4))
+    psi_i = psi
+    dpsi_i = np.zeros((n, 4))
+    dpsi_i[:, 0] = 1.0
+    for i in range(4):
+        vi = v + cs[i] * a
+        dvi = np.array([0.0, 1.0, cs[i], 0.0])
+        th = psi_i + beta
+        c, s = np.cos(th), np.sin(th)
+        dth = dpsi_i + e_d
+        kx, ky, kp = vi * c, vi * s, vi * sbk
+        dkx = c[:, None] * dvi - (vi * s)[:, None] * dth
+        dky = s[:, None] * dvi + (vi * c)[:, None] * dth
+        dkp = sbk[:, None] * dvi
+        dkp[:, 3] += vi * cbk * dbeta
+        wi = w[i]
+        Fx += wi * kx
+        Fy += wi * ky
+        Fp += wi * kp
+        dFx += wi * dkx
+        dFy += wi * dky
+        dFp += wi * dkp
+        if i < 3:
+            psi_i = psi + cs[i + 1] * kp
+            dpsi_i = cs[i + 1] * dkp
+            dpsi_i[:, 0] += 1.0
+    h6 = h / 6.0
+    F = np.stack([xbar[:, 0] + h6 * Fx, xbar[:, 1] + h6 * Fy, psi + h6 * Fp, v + h * a], 1)
+    A = np.zeros((n, 4, 4))
+    A[:, 0, 0] = A[:, 1, 1] = A[:, 3, 3] = 1.0
+    A[:, 0, 2:] = h6 * dFx[:, :2]
+    A[:, 1, 2:] = h6 * dFy[:, :2]
+    A[:, 2, 2:] = h6 * dFp[:, :2]
+    A[:, 2, 2] += 1.0
+    B = np.zeros((n, 4, 2))
+    B[:, 0] = h6 * dFx[:, 2:]
+    B[:, 1] = h6 * dFy[:, 2:]
+    B[:, 2] = h6 * dFp[:, 2:]
+    B[:, 3, 0] = h
+    return A, B, F
 
 
 def steer_for_curvature(kappa: np.ndarray, L: float = EGO_LENGTH, delta_max: float = math.pi / 4) -> np.ndarray:
@@ -252,12 +338,16 @@ def footprint_violation(states: np.ndarray, polygon, length: float = EGO_LENGTH,
     shapely.prepare(poly)
     covered = shapely.covers(poly, rects)
     depth = np.zeros(len(states))
-    for i in np.nonzero(~covered)[0]:
-        diff = shapely.difference(rects[i], poly)
-        if diff.is_empty or diff.area < 1e-9:
-            continue
-        pts = shapely.get_coordinates(diff)
-        depth[i] = float(shapely.distance(shapely.points(pts), poly).max())
+    unc = np.nonzero(~covered)[0]
+    if len(unc):
+        diff = shapely.difference(rects[unc], poly)
+        keep = shapely.area(diff) >= 1e-9
+        if keep.any():
+            pts, idx = shapely.get_coordinates(diff[keep], return_index=True)
+            d = shapely.distance(shapely.points(pts), poly)
+            out = np.zeros(int(keep.sum()))
+            np.maximum.at(out, idx, d)
+            depth[unc[keep]] = out
     return depth
 
 
@@ -284,6 +374,7 @@ class StageData:
     s_stop: float  # the front points' stop line (arc length, margins applied)
     s_pts: np.ndarray
     pt_g0: np.ndarray  # (T, P) lateral offsets of the body points at the guess
+    s_all: np.ndarray | None = None  # (T, 1+P+F) projections (centre, body points): the next estimate
 
     def hard_violation(self, hard_stages: int) -> float:
         """How far (m) the guess's body points are outside the hard (margin-free) bounds in the
@@ -342,68 +433,87 @@ def stop_line(cor: Corridor, v0: float, a_prev: float, cfg: MPCConfig) -> StopLi
 
 
 def stage_data(cor: Corridor, X: np.ndarray, cfg: MPCConfig, target_speed: float,
-               s_pts_guess: np.ndarray | None = None, stop: StopLine | None = None) -> StageData:
-    """Assign the corridor geometry to the stages of the guess X (T+1, 4)."""
+               s_pts_guess: np.ndarray | None = None, stop: StopLine | None = None,
+               tight: np.ndarray | None = None) -> StageData:
+    """Assign the corridor geometry to the stages of the guess X (T+1, 4).
+
+    s_pts_guess: the previous assignment's `s_all` (T, 1+P+F) as the starting estimate of the
+    projections (None: the guess's own path length for the centre). tight (T, P, 2): extra margins
+    on the body points' lower / upper lateral bounds (footprint verification)."""
     T = cfg.horizon
     Xs = X[1:]
     P = np.asarray(cfg.lateral_points, dtype=np.float64)
     F = np.asarray(cfg.front_points, dtype=np.float64)
+    nP, nF = len(P), len(F)
+    f_is_c = bool(np.all(F == 0.0))  # front point(s) at the centre: the centre's projection
+    B = P if f_is_c else np.concatenate([P, F], 0)  # body points (lateral, then front)
     c, s_ = np.cos(Xs[:, 2]), np.sin(Xs[:, 2])
-    R = np.stack([np.stack([c, -s_], -1), np.stack([s_, c], -1)], -2)  # (T, 2, 2)
-    # all points of a stage in one projection: centre, lateral body points, front points
-    pts = Xs[:, None, :2] + np.einsum("kij,pj->kpi", R, P)  # (T, P, 2)
-    fpts = Xs[:, None, :2] + np.einsum("kij,pj->kpi", R, F)  # (T, F, 2)
-    allp = np.concatenate([Xs[:, None, :2], pts, fpts], 1)  # (T, 1+P+F, 2)
-    guess = None
-    if s_pts_guess is not None:
-        gc = s_pts_guess.mean(1, keepdims=True)
-        guess = np.concatenate([gc, s_pts_guess, np.broadcast_to(gc, (T, len(F)))], 1).reshape(-1)
-    s_all, _ = cor.project(allp.reshape(-1, 2), guess)
-    g_all = cor.interp(s_all)
-    nQ = 1 + len(P) + len(F)
-    head = g_all["heading"].reshape(T, nQ)
-    cen = g_all["centre"].reshape(T, nQ, 2)
-    s_all = s_all.reshape(T, nQ)
-    s_c = s_all[:, 0]
-    kappa = g_all["curvature"].reshape(T, nQ)[:, 0]
-    yaw_ref = head[:, 0] - slip_for_curvature(kappa, cfg.wheelbase_m, cfg.delta_max)
-    nrm = np.stack([-np.sin(head[:, 0]), np.cos(head[:, 0])], 1)
-    g = {"centre": cen[:, 0]}
-    # lateral body points
-    sp_ = s_all[:, 1:1 + len(P)].reshape(-1)
-    hp = head[:, 1:1 + len(P)].reshape(-1)
-    pn = np.stack([-np.sin(hp), np.cos(hp)], 1)
+    bx = Xs[:, 0, None] + c[:, None] * B[None, :, 0] - s_[:, None] * B[None, :, 1]  # (T, P+F)
+    by = Xs[:, 1, None] + s_[:, None] * B[None, :, 0] + c[:, None] * B[None, :, 1]
+    if s_pts_guess is not None and np.shape(s_pts_guess) == (T, 1 + nP + nF):
+        s_c, _ = cor.project_local(Xs[:, :2], s_pts_guess[:, 0])
+        est_b = s_pts_guess[:, 1:]
+    else:
+        # the guess's own path length from the ego (the centre line starts at the ego)
+        seg = np.hypot(np.diff(X[:, 0]), np.diff(X[:, 1]))
+        s_c, _ = cor.project_local(Xs[:, :2], np.cumsum(seg))
+        fc = cor.interp_fields(s_c)
+        tcx, tcy = np.cos(fc[:, 2]), np.sin(fc[:, 2])
+        est_b = s_c[:, None] + (bx - fc[:, 0, None]) * tcx[:, None] + (by - fc[:, 1, None]) * tcy[:, None]
+    s_b, _ = cor.project_local(np.stack([bx.ravel(), by.ravel()], 1), est_b[:, :len(B)].ravel())
+    s_b = s_b.reshape(T, len(B))
+    if f_is_c:
+        s_b = np.concatenate([s_b, np.repeat(s_c[:, None], nF, 1)], 1)
+        bx = np.concatenate([bx, np.repeat(Xs[:, 0, None], nF, 1)], 1)
+        by = np.concatenate([by, np.repeat(Xs[:, 1, None], nF, 1)], 1)
+    s_all = np.concatenate([s_c[:, None], s_b], 1)
+    f_all = cor.interp_fields(s_all.ravel()).reshape(T, 1 + nP + nF, 6)
+    fc = f_all[:, 0]
+    kappa = fc[:, 3]
+    yaw_ref = fc[:, 2] - slip_for_curvature(kappa, cfg.wheelbase_m, cfg.delta_max)
+    nrm = np.stack([-np.sin(fc[:, 2]), np.cos(fc[:, 2])], 1)
+    # lateral body points: normals and centre points at their projections
+    fp = f_all[:, 1:1 + nP]
+    hp = fp[..., 2]
+    pnx, pny = -np.sin(hp), np.cos(hp)
+    sp_ = s_all[:, 1:1 + nP]
     # beyond the last passable section (the usable length) the corridor is too narrow or unknown:
     # points there (an overrun) keep the bounds of the last passable section
     s_pass = max(cor.s[0], min(cor.usable_length, cor.length) - 1e-6)
-    lo, hi = _conservative_bounds(cor, np.minimum(sp_, s_pass), cfg.bound_window_m)
-    nr = (pn * cen[:, 1:1 + len(P)].reshape(-1, 2)).sum(1)
-    g0 = (pn * pts.reshape(-1, 2)).sum(1) - nr
+    lo, hi = _conservative_bounds(cor, np.minimum(sp_.ravel(), s_pass), cfg.bound_window_m)
+    nr = pnx * fp[..., 0] + pny * fp[..., 1]
+    g0 = pnx * bx[:, :nP] + pny * by[:, :nP] - nr
     # front points: progress along the centre line; beyond the ends it continues along the end
     # tangent: progress = off + t . c
-    sf = s_all[:, 1 + len(P):].reshape(-1)
-    hf = head[:, 1 + len(P):].reshape(-1)
-    ft = np.stack([np.cos(hf), np.sin(hf)], 1)
-    foff = sf - (ft * fpts.reshape(-1, 2)).sum(1)
+    hf = f_all[:, 1 + nP:, 2]
+    ftx, fty = np.cos(hf), np.sin(hf)
+    foff = s_all[:, 1 + nP:] - (ftx * bx[:, nP:] + fty * by[:, nP:])
     if stop is None:
         stop = stop_line(cor, float(X[0, 3]), 0.0, cfg)
     s_stop = stop.s_front
     room = np.maximum(0.0, s_stop - cfg.length_m / 2 - s_c)
     v_cap = np.sqrt(2.0 * stop.a_cap * room)
     # curvature speed limit, looking ahead one second along the path
-    ahead = np.maximum(1.0, X[0, 3]) * 1.0
-    look = s_c[:, None] + np.linspace(0.0, ahead, 6)[None]
-    kmax = np.abs(cor.interp(look.reshape(-1))["curvature"]).reshape(look.shape).max(1)
+    ahead = max(1.0, float(X[0, 3])) * 1.0
+    look = (s_c[:, None] + np.linspace(0.0, ahead, 6)[None]).ravel()
+    kmax = np.abs(np.interp(look, cor.s, cor.curvature)).reshape(T, 6).max(1)
     v_curv = np.sqrt(cfg.a_lat_max / np.maximum(kmax, 1e-6))
     v_ref = np.minimum(np.minimum(target_speed, v_curv), v_cap)
     m = cfg.lat_margin_m
+    lo = lo.reshape(T, nP)
+    hi = hi.reshape(T, nP)
+    if tight is not None:
+        lo, hi = lo + tight[..., 0], hi - tight[..., 1]
+        mid = 0.5 * (lo + hi)
+        cross = lo > hi
+        lo, hi = np.where(cross, mid, lo), np.where(cross, mid, hi)
     return StageData(
-        r=g["centre"], n=nrm, s=s_c, yaw_ref=yaw_ref, v_ref=v_ref, v_cap=v_cap,
-        pt_n=pn.reshape(T, len(P), 2), pt_nr=nr.reshape(T, len(P)),
-        pt_lo=(lo + m).reshape(T, len(P)), pt_hi=(hi - m).reshape(T, len(P)),
-        pt_lo_hard=lo.reshape(T, len(P)), pt_hi_hard=hi.reshape(T, len(P)),
-        fr_t=ft.reshape(T, len(F), 2), fr_off=foff.reshape(T, len(F)), s_stop=s_stop,
-        s_pts=sp_.reshape(T, len(P)), pt_g0=g0.reshape(T, len(P)))
+        r=fc[:, :2].copy(), n=nrm, s=s_c, yaw_ref=yaw_ref, v_ref=v_ref, v_cap=v_cap,
+        pt_n=np.stack([pnx, pny], -1), pt_nr=nr,
+        pt_lo=lo + m, pt_hi=hi - m,
+        pt_lo_hard=lo, pt_hi_hard=hi,
+        fr_t=np.stack([ftx, fty], -1), fr_off=foff, s_stop=s_stop,
+        s_pts=sp_, pt_g0=g0, s_all=s_all)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -413,8 +523,9 @@ class LinearMPCQP:
 
     Variables z = [x_0..x_T (4 each), u_0..u_{T-1} (2 each), s_1..s_T (corridor slacks),
     sv_1..sv_T (speed-cap slacks)]; OSQP form: min 1/2 z'Pz + q'z s.t. l <= Az <= u.
-    `values(...)` fills P's and A's data in the CSC order of the matrices built here, so OSQP
-    can be updated in place (`update(Px=..., Ax=...)`) without re-analysing the pattern.
+    `values_step(...)` fills P's and A's data in the CSC order of the matrices built here (index
+    maps and constant parts prepared once), so OSQP is updated in place (`update(Px=..., Ax=...)`)
+    without re-analysing the pattern.
     """
 
     def __init__(self, cfg: MPCConfig):
@@ -430,6 +541,7 @@ class LinearMPCQP:
         self.n = self.off_sv + T
         self._build_A()
         self._build_P()
+        self._prepare_fast()
 
     # --- A -----------------------------------------------------------------------------------
     def _build_A(self):
@@ -572,105 +684,148 @@ class LinearMPCQP:
         w[-1] = self.cfg.terminal_weight
         return w
 
-    def values(self, x0, u_prev, A, B, c, Xbar, sd: StageData, hard_stages: int, Ubar=None, trust=None):
-        """-> (Px, q, Ax, l, u) for OSQP, in the CSC order of this structure."""
+    # --- fast per-iteration assembly (step form) ---------------------------------------------
+    def _prepare_fast(self):
+        """Constant parts and CSC index maps of the step-form QP data (computed once)."""
         cfg, T, nP, nF = self.cfg, self.T, self.nP, self.nF
+        cs = cfg.cost_scale
         w = self.stage_weights()
-        # ---- cost
+        self._w = w
+        # P: constant entries (scaled) in CSC order; the position block is filled per solve
+        inv = np.empty(self._P_nnz, dtype=np.int64)
+        inv[self.P_perm] = np.arange(self._P_nnz)
+        coo = np.zeros(self._P_nnz)
+        o = 3 * T
+        coo[o:o + T] = 2.0 * cfg.w_yaw * w; o += T
+        coo[o:o + T] = 2.0 * cfg.w_v * w; o += T
+        du = np.tile([cfg.w_a, cfg.w_delta], T) + 2 * np.tile([cfg.w_da, cfg.w_ddelta], T)
+        du[-NU:] -= np.array([cfg.w_da, cfg.w_ddelta])
+        coo[o:o + NU * T] = 2.0 * du; o += NU * T
+        coo[o:o + NU * (T - 1)] = -2.0 * np.tile([cfg.w_da, cfg.w_ddelta], T - 1); o += NU * (T - 1)
+        coo[o:o + T] = 2.0 * cfg.q_corridor; o += T
+        coo[o:o + T] = 2.0 * cfg.q_speed
+        self._Px0 = (coo * cs)[self.P_perm]
+        self._pi_xx, self._pi_xy, self._pi_yy = inv[0:T], inv[T:2 * T], inv[2 * T:3 * T]
+        # A: constant values in CSC order, index maps of the variable blocks
+        invA = np.empty(len(self.A_perm), dtype=np.int64)
+        invA[self.A_perm] = np.arange(len(self.A_perm))
+        self._Ax0 = self._A_coo_vals.copy()
+        self._Ax0[self.A_blocks["dyn_A"]] = 0.0
+        self._Ax0[self.A_blocks["dyn_B"]] = 0.0
+        self._Ax0[self.A_blocks["corr_x"]] = 0.0
+        self._Ax0 = self._Ax0[self.A_perm]
+        self._ai_dynA = invA[np.arange(self.A_blocks["dyn_A"].start, self.A_blocks["dyn_A"].stop)]
+        self._ai_dynB = invA[np.arange(self.A_blocks["dyn_B"].start, self.A_blocks["dyn_B"].stop)]
+        self._ai_corr = invA[np.arange(self.A_blocks["corr_x"].start, self.A_blocks["corr_x"].stop)]
+        # the dynamics' identity and B entries that never change: A[3,3] = 1 etc. are all filled
+        # per solve from linearize (A, B dense 4x4 / 4x2 blocks)
+        # bounds: constant parts (absolute values; the row values at z_bar are subtracted per solve)
+        inf = np.inf
+        l0 = np.zeros(self.m)
+        u0 = np.zeros(self.m)
+        self._umin = np.tile([cfg.a_min, -cfg.delta_max], T)
+        self._umax = np.tile([cfg.a_max, cfg.delta_max], T)
+        rate = np.array([cfg.jerk_max, cfg.delta_rate_max]) * cfg.dt
+        self._lr = np.tile(-rate, T)
+        self._ur = np.tile(rate, T)
+        l0[self.row_slack] = 0.0
+        u0[self.row_slack] = inf
+        self._l0, self._u0 = l0, u0
+        self._corr_inf_l = np.full((T, nP + nF), -inf)
+        self._corr_inf_u = np.full((T, nP), inf)
+        self._Pb = np.asarray(cfg.lateral_points, dtype=np.float64)
+        self._Fb = np.asarray(cfg.front_points, dtype=np.float64)
+        self._stop_off = cfg.length_m / 2 - self._Fb[:, 0]
+        self._xs = NX * np.arange(1, T + 1)
+        self._wdu = np.array([cfg.w_da, cfg.w_ddelta])
+        self._wu = np.array([cfg.w_a, cfg.w_delta])
+
+    def values_step(self, x0, u_prev, A, B, F, Xbar, Ubar, sd: StageData, hard_stages: int, trust=None):
+        """The step-form QP data at z_bar = (Xbar, Ubar, 0, 0), in this structure's CSC order:
+        -> (Px, q, Ax, l, u, J_bar) for min 1/2 dz'P dz + q'dz s.t. l <= A dz <= u, where q is
+        the cost gradient at z_bar and l, u the bounds minus the rows' values at z_bar (all
+        scaled by cost_scale where the cost enters), J_bar the unscaled absolute cost at z_bar.
+        F: the RK4 steps at (Xbar[:-1], Ubar) (linearize_fast)."""
+        cfg, T, nP = self.cfg, self.T, self.nP
+        cs = cfg.cost_scale
+        w = self._w
+        Xs = Xbar[1:]
+        # ---- cost: P (position block), gradient and value at z_bar
         nx_, ny_ = sd.n[:, 0], sd.n[:, 1]
         wl = 2.0 * cfg.w_lat * w
-        Pv = np.empty(self._P_nnz)
-        o = 0
-        Pv[o:o + T] = wl * nx_ * nx_; o += T
-        Pv[o:o + T] = wl * nx_ * ny_; o += T
-        Pv[o:o + T] = wl * ny_ * ny_; o += T
-        Pv[o:o + T] = 2.0 * cfg.w_yaw * w; o += T
-        Pv[o:o + T] = 2.0 * cfg.w_v * w; o += T
-        du = np.tile([cfg.w_a, cfg.w_delta], T) + 2 * np.tile([cfg.w_da, cfg.w_ddelta], T)
-        du[-NU:] -= np.array([cfg.w_da, cfg.w_ddelta])  # the last control has one rate term
-        Pv[o:o + NU * T] = 2.0 * du; o += NU * T
-        Pv[o:o + NU * (T - 1)] = -2.0 * np.tile([cfg.w_da, cfg.w_ddelta], T - 1); o += NU * (T - 1)
-        Pv[o:o + T] = 2.0 * cfg.q_corridor; o += T
-        Pv[o:o + T] = 2.0 * cfg.q_speed; o += T
-        q = np.zeros(self.n)
-        nr = (sd.n * sd.r).sum(1)
-        xs = NX * np.arange(1, T + 1)
-        q[xs] = -wl * nr * nx_
-        q[xs + 1] = -wl * nr * ny_
-        q[xs + 2] = -2.0 * cfg.w_yaw * w * sd.yaw_ref
-        q[xs + 3] = -2.0 * cfg.w_v * w * sd.v_ref
-        q[self.off_u:self.off_u + NU] = -2.0 * np.array([cfg.w_da, cfg.w_ddelta]) * u_prev
-        q[self.off_sc:self.off_sc + T] = cfg.rho_corridor
-        q[self.off_sv:self.off_sv + T] = cfg.rho_speed
-        # the constant terms of the cost (so that objectives compare with the NLP's)
-        self.last_const = float(np.sum(w * (cfg.w_lat * nr ** 2 + cfg.w_yaw * sd.yaw_ref ** 2 + cfg.w_v * sd.v_ref ** 2))
-                                + cfg.w_da * u_prev[0] ** 2 + cfg.w_ddelta * u_prev[1] ** 2)
-        # ---- constraints
-        v = self._A_coo_vals
-        v[self.A_blocks["dyn_A"]] = -A.ravel()
-        v[self.A_blocks["dyn_B"]] = -B.ravel()
-        Xs = Xbar[1:]
-        cs, sn = np.cos(Xs[:, 2]), np.sin(Xs[:, 2])
-        Pb = np.asarray(cfg.lateral_points)
-        Fb = np.asarray(cfg.front_points)
-        # d c / d yaw for body point b: (-sin b_x - cos b_y, cos b_x - sin b_y)
-        def dyaw(bp):
-            return np.stack([-sn[:, None] * bp[None, :, 0] - cs[:, None] * bp[None, :, 1],
-                             cs[:, None] * bp[None, :, 0] - sn[:, None] * bp[None, :, 1]], -1)
-        def pos(bp):
-            return np.stack([Xs[:, 0, None] + cs[:, None] * bp[None, :, 0] - sn[:, None] * bp[None, :, 1],
-                             Xs[:, 1, None] + sn[:, None] * bp[None, :, 0] + cs[:, None] * bp[None, :, 1]], -1)
-        dP, cP = dyaw(Pb), pos(Pb)  # (T, nP, 2)
-        dF, cF = dyaw(Fb), pos(Fb)
-        Gp = np.concatenate([sd.pt_n, (sd.pt_n * dP).sum(-1, keepdims=True)], -1)  # (T, nP, 3)
-        Gf = np.concatenate([sd.fr_t, (sd.fr_t * dF).sum(-1, keepdims=True)], -1)
-        G = np.concatenate([Gp, Gp, Gf], 1)  # (T, per, 3)
-        v[self.A_blocks["corr_x"]] = G.ravel()
-        Ax = v[self.A_perm]
-        # bounds
-        inf = np.inf
-        l = np.empty(self.m)
-        u = np.empty(self.m)
-        l[self.row_init] = u[self.row_init] = x0
-        l[self.row_dyn] = u[self.row_dyn] = c.ravel()
-        umin = np.array([cfg.a_min, -cfg.delta_max])
-        umax = np.array([cfg.a_max, cfg.delta_max])
-        lu, uu = np.tile(umin, T), np.tile(umax, T)
-        if trust is not None and Ubar is not None:
-            # trust region on the step of the inputs (keeps the linearisation valid)
+        Px = self._Px0.copy()
+        Px[self._pi_xx] = cs * wl * nx_ * nx_
+        Px[self._pi_xy] = cs * wl * nx_ * ny_
+        Px[self._pi_yy] = cs * wl * ny_ * ny_
+        e = nx_ * (Xs[:, 0] - sd.r[:, 0]) + ny_ * (Xs[:, 1] - sd.r[:, 1])
+        ey = Xs[:, 2] - sd.yaw_ref
+        ev = Xs[:, 3] - sd.v_ref
+        dU = np.diff(np.vstack([u_prev[None], Ubar]), axis=0)  # (T, 2) rates
+        g = np.zeros(self.n)
+        xs = self._xs
+        g[xs] = wl * nx_ * e
+        g[xs + 1] = wl * ny_ * e
+        g[xs + 2] = 2.0 * cfg.w_yaw * w * ey
+        g[xs + 3] = 2.0 * cfg.w_v * w * ev
+        gu = 2.0 * self._wu * Ubar + 2.0 * self._wdu * dU
+        gu[:-1] -= 2.0 * self._wdu * dU[1:]
+        g[self.off_u:self.off_sc] = gu.ravel()
+        g[self.off_sc:self.off_sv] = cfg.rho_corridor
+        g[self.off_sv:] = cfg.rho_speed
+        J = float(np.sum(w * (cfg.w_lat * e * e + cfg.w_yaw * ey * ey + cfg.w_v * ev * ev))
+                  + np.sum(self._wu * Ubar * Ubar) + np.sum(self._wdu * dU * dU))
+        # ---- constraint matrix
+        Ax = self._Ax0.copy()
+        Ax[self._ai_dynA] = -A.ravel()
+        Ax[self._ai_dynB] = -B.ravel()
+        cth, sth = np.cos(Xs[:, 2]), np.sin(Xs[:, 2])
+        Pb, Fb = self._Pb, self._Fb
+        # d c / d yaw of body point b: (-sin b_x - cos b_y, cos b_x - sin b_y)
+        dPx = -sth[:, None] * Pb[None, :, 0] - cth[:, None] * Pb[None, :, 1]
+        dPy = cth[:, None] * Pb[None, :, 0] - sth[:, None] * Pb[None, :, 1]
+        dFx = -sth[:, None] * Fb[None, :, 0] - cth[:, None] * Fb[None, :, 1]
+        dFy = cth[:, None] * Fb[None, :, 0] - sth[:, None] * Fb[None, :, 1]
+        pnx, pny = sd.pt_n[..., 0], sd.pt_n[..., 1]
+        ftx, fty = sd.fr_t[..., 0], sd.fr_t[..., 1]
+        Gp = np.stack([pnx, pny, pnx * dPx + pny * dPy], -1)  # (T, P, 3)
+        Gf = np.stack([ftx, fty, ftx * dFx + fty * dFy], -1)
+        Ax[self._ai_corr] = np.concatenate([Gp, Gp, Gf], 1).ravel()
+        # ---- bounds minus the rows' values at z_bar
+        l = self._l0.copy()
+        u = self._u0.copy()
+        l[self.row_init] = u[self.row_init] = x0 - Xbar[0]
+        l[self.row_dyn] = u[self.row_dyn] = (F - Xs).ravel()
+        ub = Ubar.ravel()
+        lu, uu = self._umin, self._umax
+        if trust is not None:
             tr = np.tile(np.asarray(trust, dtype=np.float64), T)
-            ub = Ubar.ravel()
             lu = np.minimum(np.maximum(lu, ub - tr), uu)
             uu = np.maximum(np.minimum(uu, ub + tr), lu)
-        l[self.row_inp] = lu
-        u[self.row_inp] = uu
-        rate = np.array([cfg.jerk_max, cfg.delta_rate_max]) * cfg.dt
-        lr = np.tile(-rate, T)
-        ur = np.tile(rate, T)
-        lr[:NU] += u_prev
-        ur[:NU] += u_prev
-        l[self.row_rate], u[self.row_rate] = lr, ur
-        l[self.row_cap], u[self.row_cap] = 0.0, np.minimum(sd.v_cap, cfg.v_max)
-        # corridor: linearised g(x) = n.(c(x) - r): constant part
-        Xb3 = Xs[:, None, :3]
-        gz_p = (Gp * Xb3).sum(-1)  # G xbar
-        g0_p = (sd.pt_n * cP).sum(-1) - sd.pt_nr  # g(xbar)
-        lo = np.where(np.arange(T)[:, None] < hard_stages, sd.pt_lo_hard, sd.pt_lo)
-        hi = np.where(np.arange(T)[:, None] < hard_stages, sd.pt_hi_hard, sd.pt_hi)
-        lo_row = lo - g0_p + gz_p
-        hi_row = hi - g0_p + gz_p
-        gz_f = (Gf * Xs[:, None, :3]).sum(-1)
-        h0_f = sd.fr_off + (sd.fr_t * cF).sum(-1)  # progress at xbar
-        stop_row = sd.s_stop - (cfg.length_m / 2 - Fb[None, :, 0]) - h0_f + gz_f
-        lc = np.concatenate([lo_row, np.full((T, nP), -inf), np.full((T, nF), -inf)], 1)
-        uc = np.concatenate([np.full((T, nP), inf), hi_row, stop_row], 1)
-        l[self.row_corr] = lc.ravel()
-        u[self.row_corr] = uc.ravel()
-        ls = np.zeros(2 * T)
-        us = np.full(2 * T, inf)
-        us[:min(hard_stages, T)] = 0.0
-        l[self.row_slack], u[self.row_slack] = ls, us
-        return Pv[self.P_perm], q, Ax, l, u
+        l[self.row_inp] = lu - ub
+        u[self.row_inp] = uu - ub
+        rv = dU.ravel()  # row values: u_0 - 0 for the first row pair (its bound holds u_prev)
+        rv0 = rv.copy()
+        rv0[:NU] = ub[:NU] - u_prev  # row 0 is u_0 itself, bounded by u_prev +- rate
+        l[self.row_rate] = self._lr - rv0
+        u[self.row_rate] = self._ur - rv0
+        vb = Xs[:, 3]
+        l[self.row_cap] = -vb
+        u[self.row_cap] = np.minimum(sd.v_cap, cfg.v_max) - vb
+        hard = (np.arange(T) < hard_stages)[:, None]
+        lo = np.where(hard, sd.pt_lo_hard, sd.pt_lo)
+        hi = np.where(hard, sd.pt_hi_hard, sd.pt_hi)
+        # lateral offsets and progress at z_bar
+        cPx = Xs[:, 0, None] + cth[:, None] * Pb[None, :, 0] - sth[:, None] * Pb[None, :, 1]
+        cPy = Xs[:, 1, None] + sth[:, None] * Pb[None, :, 0] + cth[:, None] * Pb[None, :, 1]
+        g0 = pnx * cPx + pny * cPy - sd.pt_nr
+        cFx = Xs[:, 0, None] + cth[:, None] * Fb[None, :, 0] - sth[:, None] * Fb[None, :, 1]
+        cFy = Xs[:, 1, None] + sth[:, None] * Fb[None, :, 0] + cth[:, None] * Fb[None, :, 1]
+        h0 = sd.fr_off + ftx * cFx + fty * cFy
+        l[self.row_corr] = np.concatenate([lo - g0, self._corr_inf_l], 1).ravel()
+        u[self.row_corr] = np.concatenate([self._corr_inf_u, hi - g0, sd.s_stop - self._stop_off[None] - h0], 1).ravel()
+        if hard_stages > 0:
+            u[self.row_slack.start:self.row_slack.start + min(hard_stages, T)] = 0.0
+        return Px, g * cs, Ax, l, u, J
 
     def dual_shift_index(self, n_shift: int) -> np.ndarray:
         """Index idx (m,) so that y_new = y_old[idx] moves the constraint duals `n_shift` stages
@@ -789,20 +944,32 @@ def initial_guess(x0: np.ndarray, cor: Corridor, cfg: MPCConfig, target_speed: f
 
 
 # ----------------------------------------------------------------------------------------------
-@dataclass
 class QPData:
     """One QP as handed to OSQP, in step form: z = z_bar + dz, min 1/2 dz'P dz + q'dz s.t.
     l <= A dz <= u (P upper triangular CSC). The step form keeps every row's magnitude small, so
-    OSQP's relative tolerances mean millimetres, not a fraction of the distance from the ego."""
+    OSQP's relative tolerances mean millimetres, not a fraction of the distance from the ego.
+    Px, Ax: the matrices' data in the structure's CSC order (P, A are built from them on use).
+    const: objective of the absolute problem at z_bar (objective = const + step objective);
+    P, q and const include MPCConfig.cost_scale (MPCResult.objective divides it out)."""
 
-    P: sp.csc_matrix
-    q: np.ndarray
-    A: sp.csc_matrix
-    l: np.ndarray
-    u: np.ndarray
-    z_bar: np.ndarray
-    const: float  # objective of the absolute problem at z_bar (objective = const + step objective)
-    # (P, q and const include MPCConfig.cost_scale; MPCResult.objective divides it out)
+    __slots__ = ("Px", "q", "Ax", "l", "u", "z_bar", "const", "_qp", "_P", "_A")
+
+    def __init__(self, Px, q, Ax, l, u, z_bar, const, qp):
+        self.Px, self.q, self.Ax, self.l, self.u = Px, q, Ax, l, u
+        self.z_bar, self.const, self._qp = z_bar, const, qp
+        self._P = self._A = None
+
+    @property
+    def P(self) -> sp.csc_matrix:
+        if self._P is None:
+            self._P, self._A = self._qp.matrices(self.Px, self.Ax)
+        return self._P
+
+    @property
+    def A(self) -> sp.csc_matrix:
+        if self._A is None:
+            self._P, self._A = self._qp.matrices(self.Px, self.Ax)
+        return self._A
 
 
 class OsqpMPC:
@@ -836,18 +1003,13 @@ class OsqpMPC:
 
     def build(self, x0, u_prev, Xbar, Ubar, sd: StageData, hard_stages: int) -> tuple[QPData, np.ndarray, np.ndarray]:
         """The step-form QP at the linearisation point (Xbar, Ubar); also returns Px, Ax data."""
-        A, B, c = linearize(Xbar[:-1], Ubar, self.cfg.dt, self.cfg.wheelbase_m)
+        A, B, F = linearize_fast(Xbar[:-1], Ubar, self.cfg.dt, self.cfg.wheelbase_m)
         trust = None if self.cfg.trust_a <= 0 else (self.cfg.trust_a, self.cfg.trust_delta)
-        Px, q, Ax, l, u = self.qp.values(x0, u_prev, A, B, c, Xbar, sd, hard_stages, Ubar, trust)
+        Px, q, Ax, l, u, J = self.qp.values_step(x0, u_prev, A, B, F, Xbar, Ubar, sd, hard_stages, trust)
         cs = self.cfg.cost_scale
-        if cs != 1.0:
-            Px, q = Px * cs, q * cs
-        P, Am = self.qp.matrices(Px, Ax)
+        self.qp.last_const = 0.0
         zb = self.qp.pack(Xbar, Ubar)
-        Pz = P @ zb + P.T @ zb - P.diagonal() * zb
-        Az = Am @ zb
-        const = float(0.5 * zb @ Pz + q @ zb)
-        return QPData(P, q + Pz, Am, l - Az, u - Az, zb, const), Px, Ax
+        return QPData(Px, q, Ax, l, u, zb, J * cs, self.qp), Px, Ax
 
     def solve_qp(self, x0, u_prev, Xbar, Ubar, sd: StageData, hard_stages: int, z_warm=None,
                  dual_shift: int = 0):
@@ -1026,6 +1188,32 @@ class CasadiMPC:
 
 
 # ----------------------------------------------------------------------------------------------
+@dataclass
+class _SQPState:
+    """What one MPC.solve carries between its SQP iterations."""
+
+    cor: Corridor
+    x0: np.ndarray
+    vt: float
+    u_prev: np.ndarray
+    hard: int
+    stop: StopLine
+    cold: bool
+    Xq: np.ndarray  # linearisation point (T+1, 4)
+    Uq: np.ndarray  # (T, 2) current controls
+    X: np.ndarray  # rollout of Uq
+    Xz: np.ndarray  # the QP's own states
+    sc: np.ndarray | None = None
+    sv: np.ndarray | None = None
+    s_pts: np.ndarray | None = None
+    tight: np.ndarray | None = None
+    it: int = 0
+    total_iter: int = 0
+    status: str = ""
+    obj: float = float("nan")
+    relaxed: bool = False
+
+
 class MPC:
     """Facade over both backends with SQP/RTI iterations, warm starts across calls, footprint
     verification and the braking fallback. `solve()` never raises.
@@ -1152,86 +1340,162 @@ class MPC:
             Uq = np.clip(Uq, [cfg.a_min, -cfg.delta_max], [cfg.a_max, cfg.delta_max])
             n_it = cfg.sqp_iters_warm if self.backend == "osqp" else cfg.casadi_outer_warm
             if cfg.relinearize_on_rollout:
-                Xq = rollout(x0, Uq, cfg.dt, cfg.wheelbase_m)
+                Xq, Uq = rollout_clamped(x0, Uq, cfg.dt, cfg.wheelbase_m)
         Xq[0] = x0
         if iterations is not None:
             n_it = max(1, int(iterations))
-        total_iter, status, obj = 0, "", float("nan")
-        sc = sv = None
-        s_pts = None
-        it = 0
+        st = _SQPState(cor=cor, x0=x0, vt=vt, u_prev=u_prev, hard=hard, stop=stop, cold=guess is None,
+                       Xq=Xq, Uq=Uq, X=Xq, Xz=Xq)
         max_it = n_it + cfg.sqp_extra_iters
         depth = None
-        relaxed = False
-        X = Xz = Xq
-        while it < max_it:
-            sd = stage_data(cor, Xq, cfg, vt, s_pts, stop)
-            s_pts = sd.s_pts
-            hard_k = hard
-            if hard > 0 and sd.hard_violation(hard) > cfg.hard_precheck_m:
-                hard_k, relaxed = 0, True  # the guess is already too far out: hard rows would be infeasible
-            z_warm = self.qp_pack(Xq, Uq, sc, sv)
-            if self.backend == "osqp":
-                shift = self._pending_shift if it == 0 else 0
-                if it == 0 and guess is None:
-                    self.impl._y = None  # cold start: no duals to reuse
-                z, res = self.impl.solve_qp(x0, u_prev, Xq, Uq, sd, hard_k, z_warm, shift)
-                status = str(res.info.status)
-                total_iter += int(res.info.iter)
-                # max_iter: the iterate is used (real-time iteration); the rollout's footprint is
-                # verified below like every other solution
-                usable = res.info.status_val in (1, 2) or (
-                    res.info.status_val == 7 and res.info.prim_res <= cfg.accept_prim_res)
-                if usable and z is not None:
-                    _, Uz, scz, svz = self.impl.qp.unpack(z)
-                    usable = bool(np.abs(z).max() < 1e4 and scz.max() < 50.0 and svz.max() < 100.0)
-                if not usable or z is None:  # solved / solved inaccurate / good enough at max_iter
-                    self.impl.reset_warm_start()
-                    self._fail_status = status
-                    if res.info.status_val in (3, 4) or it == 0:
-                        return None
-                    break
-                obj = (float(res.info.obj_val) + self.impl.last_qp.const) / cfg.cost_scale + self.impl.qp.last_const
-            else:
-                z, obj, stats = self.impl.solve_nlp(x0, u_prev, z_warm, sd, hard_k, self.warm)
-                status = str(stats.get("return_status", ""))
-                total_iter += int(stats.get("iter_count", 0))
-                if not stats.get("success", False):
-                    self._fail_status = status
-                    if status in ("Infeasible_Problem_Detected",) or it == 0:
-                        return None
-                    break
-            Xz, Uq, sc, sv = self.impl.qp.unpack(z)
-            Uq = np.clip(Uq, [cfg.a_min, -cfg.delta_max], [cfg.a_max, cfg.delta_max])
-            X = rollout(x0, Uq, cfg.dt, cfg.wheelbase_m)
-            self._qp_gap = float(np.abs(X[:, :2] - Xz[:, :2]).max())
-            # next linearisation point: the rollout (dynamically consistent) unless told otherwise
-            Xq = X if cfg.relinearize_on_rollout else Xz
-            it += 1
-            if it >= n_it:
-                depth = footprint_violation(X, cor.polygon, cfg.length_m, cfg.width_m)
+        while st.it < max_it:
+            r = self._sqp_iteration(st)
+            if r == "fail":
+                return None
+            if r == "stop":
+                break
+            if st.it >= n_it:
+                depth = footprint_violation(st.X, cor.polygon, cfg.length_m, cfg.width_m)
+                if stop.overrun:
+                    break  # it brakes as hard as it may: past the far end is expected
                 # iterate further only when the rollout leaves the corridor by more than the
                 # solution itself planned to (linearisation error), not when the corridor is
                 # simply too tight
-                planned = float(np.max(sc)) + cfg.lat_margin_m if sc is not None else 0.0
+                planned = float(np.max(st.sc)) + cfg.lat_margin_m if st.sc is not None else 0.0
                 if depth.max() <= max(cfg.violation_tol_m, planned + cfg.violation_tol_m):
                     break
         if depth is None:
-            depth = footprint_violation(X, cor.polygon, cfg.length_m, cfg.width_m)
+            depth = footprint_violation(st.X, cor.polygon, cfg.length_m, cfg.width_m)
+        # verification of the true footprint (corners and edges against the polygon): where the
+        # rollout still leaves the corridor, the bounds of the offending body points are tightened
+        # by the measured depth and the QP re-solved; if that does not do, the stop line is moved
+        # before the first offending stage (the car slows down and stops inside)
+        n_verify, n_stop, verify_stop = 0, 0, None
+        tol = cfg.violation_tol_m
+        while depth.max() > tol and not stop.overrun and n_verify + n_stop < cfg.verify_iters + cfg.verify_stop_iters:
+            bad = depth > tol
+            planned = float(np.max(st.sc[bad[1:]])) if st.sc is not None else 0.0
+            if n_verify < cfg.verify_iters and planned <= cfg.verify_slack_m:
+                # the QP planned to stay inside: linearisation / bound-representation error
+                n_verify += 1
+                st.tight = self._tightening(cor, st.X, depth, st.tight)
+            else:
+                # the QP itself could not stay inside (too tight at this state): stop before it
+                n_verify = cfg.verify_iters
+                n_stop += 1
+                s_c, _ = cor.project(st.X[:, :2])
+                k0 = int(np.argmax(bad))
+                s_new = max(float(s_c[max(k0 - 1, 0)]), 0.0) + cfg.length_m / 2 - cfg.verify_stop_back_m
+                s_min = cfg.length_m / 2 + braking_distance(float(x0[3]), float(u_prev[0]), cfg) + cfg.overrun_margin_m
+                s_new = max(s_new, s_min)
+                if s_new >= st.stop.s_front - 1e-3:
+                    break  # it cannot stop any earlier
+                st.stop = StopLine(s_new, abs(cfg.a_min), False, stop.s_nominal)
+                st.tight = None
+                verify_stop = s_new
+            if self._sqp_iteration(st) != "ok":
+                break
+            depth = footprint_violation(st.X, cor.polygon, cfg.length_m, cfg.width_m)
+        n_verify += n_stop
+        X, Uq, sc, sv = st.X, st.Uq, st.sc, st.sv
         self._prev = (X.copy(), Uq.copy(), None)
         max_sc = float(np.max(sc)) if sc is not None else 0.0
         max_sv = float(np.max(sv)) if sv is not None else 0.0
-        soft = max_sc > 1e-3 or max_sv > 1e-2 or relaxed
-        st = "overrun" if stop.overrun else ("ok_soft" if soft else "ok")
-        return MPCResult(X, Uq.copy(), self.times(), True, st, self.backend,
-                         iterations=total_iter, sqp_iterations=it, solve_ms=(time.perf_counter() - t0) * 1e3,
-                         objective=obj, max_slack_m=max_sc, max_speed_slack=max_sv, footprint_depth=depth,
-                         solver_status=status, qp_states=Xz.copy(),
-                         info={"hard_stages": 0 if relaxed else hard, "hard_relaxed": relaxed,
-                               "qp_rollout_gap_m": self._qp_gap, "stop_line_m": stop.s_front,
+        soft = max_sc > 1e-3 or max_sv > 1e-2 or st.relaxed or verify_stop is not None
+        status = "overrun" if stop.overrun else ("ok_soft" if soft else "ok")
+        return MPCResult(X, Uq.copy(), self.times(), True, status, self.backend,
+                         iterations=st.total_iter, sqp_iterations=st.it, solve_ms=(time.perf_counter() - t0) * 1e3,
+                         objective=st.obj, max_slack_m=max_sc, max_speed_slack=max_sv, footprint_depth=depth,
+                         solver_status=st.status, qp_states=st.Xz.copy(),
+                         info={"hard_stages": 0 if st.relaxed else hard, "hard_relaxed": st.relaxed,
+                               "qp_rollout_gap_m": self._qp_gap, "stop_line_m": st.stop.s_front,
                                "overrun": stop.overrun, "corridor_stop_m": stop.s_nominal,
+                               "verify_iterations": n_verify, "verify_stop_m": verify_stop,
                                "corridor_slack": None if sc is None else np.asarray(sc).copy(),
                                "speed_slack": None if sv is None else np.asarray(sv).copy()})
+
+    def _sqp_iteration(self, st: "_SQPState") -> str:
+        """One SQP (OSQP) or outer (CasADi) iteration at st.Xq/st.Uq; updates st. Returns "ok",
+        "fail" (no usable first solution: the caller brakes) or "stop" (keep the last iterate)."""
+        cfg = self.cfg
+        sd = stage_data(st.cor, st.Xq, cfg, st.vt, st.s_pts, st.stop, st.tight)
+        st.s_pts = sd.s_all
+        hard_k = st.hard
+        if st.hard > 0 and sd.hard_violation(st.hard) > cfg.hard_precheck_m:
+            hard_k, st.relaxed = 0, True  # the guess is already too far out: hard rows would be infeasible
+        z_warm = self.qp_pack(st.Xq, st.Uq, st.sc, st.sv)
+        first = st.it == 0
+        if self.backend == "osqp":
+            shift = self._pending_shift if first else 0
+            if first and st.cold:
+                self.impl._y = None  # cold start: no duals to reuse
+            z, res = self.impl.solve_qp(st.x0, st.u_prev, st.Xq, st.Uq, sd, hard_k, z_warm, shift)
+            st.status = str(res.info.status)
+            st.total_iter += int(res.info.iter)
+            # max_iter: the iterate is used (real-time iteration); the rollout's footprint is
+            # verified like every other solution
+            usable = res.info.status_val in (1, 2) or (
+                res.info.status_val == 7 and res.info.prim_res <= cfg.accept_prim_res)
+            if usable and z is not None:
+                _, _, scz, svz = self.impl.qp.unpack(z)
+                usable = bool(np.abs(z).max() < 1e4 and scz.max() < 50.0 and svz.max() < 100.0)
+            if not usable or z is None:
+                self.impl.reset_warm_start()
+                self._fail_status = st.status
+                return "fail" if (res.info.status_val in (3, 4) or first) else "stop"
+            st.obj = (float(res.info.obj_val) + self.impl.last_qp.const) / cfg.cost_scale + self.impl.qp.last_const
+        else:
+            z, st.obj, stats = self.impl.solve_nlp(st.x0, st.u_prev, z_warm, sd, hard_k, self.warm)
+            st.status = str(stats.get("return_status", ""))
+            st.total_iter += int(stats.get("iter_count", 0))
+            if not stats.get("success", False):
+                self._fail_status = st.status
+                return "fail" if (st.status == "Infeasible_Problem_Detected" or first) else "stop"
+        Xz, Uq, st.sc, st.sv = self.impl.qp.unpack(z)
+        Uq = np.clip(Uq, [cfg.a_min, -cfg.delta_max], [cfg.a_max, cfg.delta_max])
+        st.X, st.Uq = rollout_clamped(st.x0, Uq, cfg.dt, cfg.wheelbase_m)
+        st.Xz = Xz
+        self._qp_gap = float(np.abs(st.X[:, :2] - Xz[:, :2]).max())
+        # next linearisation point: the rollout (dynamically consistent) unless told otherwise
+        st.Xq = st.X if cfg.relinearize_on_rollout else Xz
+        st.it += 1
+        return "ok"
+
+    def _tightening(self, cor, X, depth, tight):
+        """(T, P, 2) extra lower/upper margins of the body points' lateral bounds: for every stage
+        whose footprint leaves the polygon by d, the body points on the offending side get d more
+        (accumulated over calls)."""
+        cfg = self.cfg
+        T = cfg.horizon
+        P = np.asarray(cfg.lateral_points, dtype=np.float64)
+        out = np.zeros((T, len(P), 2)) if tight is None else tight.copy()
+        bad = np.nonzero(depth[1:] > cfg.violation_tol_m)[0]
+        if len(bad) == 0:
+            return out
+        poly = cor.polygon
+        shapely.prepare(poly)
+        Xs = X[1:][bad]
+        c, s_ = np.cos(Xs[:, 2]), np.sin(Xs[:, 2])
+        pts = np.stack([Xs[:, None, 0] + c[:, None] * P[None, :, 0] - s_[:, None] * P[None, :, 1],
+                        Xs[:, None, 1] + s_[:, None] * P[None, :, 0] + c[:, None] * P[None, :, 1]], -1)
+        d = shapely.distance(shapely.points(pts.reshape(-1, 2)), poly).reshape(len(bad), len(P))
+        _, e_pts = cor.project(pts.reshape(-1, 2))
+        _, e_cen = cor.project(Xs[:, :2])
+        side = (e_pts.reshape(len(bad), len(P)) > e_cen[:, None]).astype(int)  # 1: left (upper bound)
+        extra = cfg.verify_margin_m
+        for i, k in enumerate(bad):
+            dk = float(depth[k + 1])
+            if (d[i] > 1e-9).any():
+                for j in np.nonzero(d[i] > 1e-9)[0]:
+                    out[k, j, side[i, j]] += max(d[i, j], 0.0) + extra
+            else:  # an edge cuts a notch of the polygon: both points on that side of the body
+                lat = np.sign(P[:, 1])
+                rect = shapely.polygons(footprint_corners(X[k + 1:k + 2], cfg.length_m, cfg.width_m))[0]
+                rp = shapely.get_coordinates(shapely.point_on_surface(shapely.difference(rect, poly)))[0]
+                left = (-(rp[0] - X[k + 1, 0]) * math.sin(X[k + 1, 2]) + (rp[1] - X[k + 1, 1]) * math.cos(X[k + 1, 2])) > 0
+                for j in np.nonzero(lat == (1 if left else -1))[0]:
+                    out[k, j, side[i, j]] += dk + extra
+        return out
 
     def qp_pack(self, X, U, sc, sv):
         return self.impl.qp.pack(X, U, sc, sv)

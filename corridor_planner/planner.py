@@ -5,13 +5,17 @@ at the vehicle centre on the ground), metres, seconds, radians; contours in norm
 of the stitched rig image. The ego's state at planning time is (0, 0, 0, speed).
 
 Candidate sources:
-- `plan(image, command, speed=...)` calls `corridor_source(image, command) -> (K, 50, 2)`
-  contours given at construction (the learned model will plug in here);
+- `plan(image, command, speed=...)` samples K contours with the learned model: by default the
+  shipped ContourDiff checkpoint (perception/checkpoints/contourdiff/, or `checkpoint=` a folder),
+  loaded lazily on the first call and once per planner object (a clear FileNotFoundError when it
+  is missing). K = PlannerConfig.k samples: `k - template_samples` with the command's token,
+  `template_samples` unconditioned from the command's noise template (ContourDiffPolicy.predict).
+  `corridor_source(image, command) -> (K, 50, 2)` given at construction replaces the model;
 - `plan_from_contours(contours, command, speed=...)`: contours from anywhere (labels, tests);
 - `plan_from_polygons(polygons, command, speed=...)`: ground polygons (ego frame) directly.
 
-A planner object keeps what must last across frames: the mode selector's hysteresis and kept
-corridor, the MPC's warm start and the last applied control. Nothing here raises on a bad corridor
+A planner object keeps what must last across frames: the loaded model, the mode selector's
+hysteresis and kept corridor, the MPC's warm start and the last applied control. Nothing here raises on a bad corridor
 or a failed solve: the Plan's status says what happened (a braking trajectory when needed). Bad
 *inputs* (image shape/dtype, NaN speed, unknown command) raise ValueError.
 """
@@ -20,6 +24,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
 from typing import Callable
 
 import numpy as np
@@ -50,6 +55,14 @@ class PlannerConfig:
     frame_dt_s: float = 0.1  # assumed time between calls when `elapsed_s` is not given
     min_target_speed_mps: float = 3.0  # target_speed=None holds max(speed, this)
     max_speed_mps: float = 60.0  # larger |speed| is rejected as a bad input
+    # the model (plan(image, ...)): K samples, of them template_samples unconditioned from the
+    # command's noise template (the rest with the command token); seed + frame index per call
+    k: int = 6
+    template_samples: int = 0
+    sampler: str | None = None  # None: the checkpoint's sampling config (DDIM)
+    steps: int | None = None
+    seed: int = 0
+    torch_threads: int | None = None  # torch intra-op threads while sampling (None: leave torch's)
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -130,17 +143,85 @@ class CorridorPlanner:
     """Stateful planner (hysteresis, kept corridor, MPC warm starts). See the module docstring."""
 
     def __init__(self, rig: CameraRig | None = None, config: PlannerConfig = PlannerConfig(),
-                 corridor_source: CorridorSource | None = None):
+                 corridor_source: CorridorSource | None = None, checkpoint=None, policy=None):
+        """rig: the camera rig of the images (None: the model's rig once it is loaded, else the
+        default rig); corridor_source: replaces the model; checkpoint: a ContourDiff checkpoint
+        folder (None: the shipped one); policy: an already loaded ContourDiffPolicy."""
+        self._rig_given = rig is not None
         self.rig = rig if rig is not None else default_rig()
         self.cfg = config
         self.corridor_source = corridor_source
+        self.checkpoint = checkpoint
+        self.policy = policy
+        self.model_loads = 0
+        self._frame = 0
+        if config.k < 1 or not 0 <= config.template_samples <= config.k:
+            raise ValueError(f"need k >= 1 and 0 <= template_samples <= k, got k={config.k}, "
+                             f"template_samples={config.template_samples}")
+        if policy is not None:
+            self._adopt_policy_rig()
         self.selector = ModeSelector(config.selector)
         self.mpc = MPC(config.mpc, config.backend)
         self._last_plan: Plan | None = None
         self._u_prev = np.zeros(2)
 
+    # ---- the model ------------------------------------------------------------------------------
+    def _adopt_policy_rig(self):
+        prig = getattr(self.policy, "rig", None)
+        if prig is None:
+            return
+        if not self._rig_given:
+            self.rig = prig
+        elif (prig.height, prig.width) != (self.rig.height, self.rig.width):
+            raise ValueError(f"the model's rig makes {prig.height}x{prig.width} images, the planner's rig "
+                             f"{self.rig.height}x{self.rig.width}")
+
+    def load_model(self):
+        """Load the ContourDiff policy (once per planner object) and return it."""
+        if self.policy is None:
+            import perception.policy as pp
+
+            folder = Path(self.checkpoint) if self.checkpoint is not None else pp.DEFAULT_CHECKPOINT
+            if not (folder / "config.json").exists() or not (folder / "model.safetensors").exists():
+                raise FileNotFoundError(
+                    f"no ContourDiff checkpoint at {folder} (config.json + model.safetensors): train one "
+                    f"(python -m perception.train) or give CorridorPlanner(checkpoint=FOLDER), a loaded "
+                    f"policy=, or corridor_source=callable(image, command) -> (K, 50, 2) contours")
+            self.policy = pp.ContourDiffPolicy.from_checkpoint(folder)
+            self.model_loads += 1
+            self._adopt_policy_rig()
+        return self.policy
+
+    def sample_contours(self, image: np.ndarray, command: str) -> np.ndarray:
+        """K candidate contours (K, 50, 2) for one image from the model (see the module docstring)."""
+        cfg = self.cfg
+        pol = self.load_model()
+        seed = cfg.seed + self._frame
+        n_tpl = cfg.template_samples
+        out = []
+        threads = None
+        if cfg.torch_threads is not None:
+            import torch
+
+            threads = torch.get_num_threads()
+            torch.set_num_threads(int(cfg.torch_threads))
+        try:
+            if cfg.k - n_tpl > 0:
+                out.append(pol.predict(image, command, k=cfg.k - n_tpl, sampler=cfg.sampler, steps=cfg.steps,
+                                       seed=seed)[0])
+            if n_tpl > 0:
+                out.append(pol.predict(image, None, k=n_tpl, sampler=cfg.sampler, steps=cfg.steps, seed=seed + 7919,
+                                       templates=[command])[0])
+        finally:
+            if threads is not None:
+                import torch
+
+                torch.set_num_threads(threads)
+        return np.concatenate(out, 0)
+
     def reset(self):
-        """Forget everything carried across frames (a new episode)."""
+        """Forget everything carried across frames (a new episode); the loaded model stays."""
+        self._frame = 0
         self.selector.reset()
         self.mpc.reset()
         self._last_plan = None
@@ -190,23 +271,31 @@ class CorridorPlanner:
     def plan(self, image: np.ndarray, command: str | int, *, speed: float, target_speed: float | None = None,
              elapsed_s: float | None = None, ego_motion: tuple[float, float, float] | None = None,
              context: str | None = None) -> Plan:
-        """Sample candidate corridors for `image` with the corridor source and plan (see
-        plan_from_contours for the keyword arguments)."""
+        """Sample K candidate corridors for `image` (the model, or the corridor source) and plan
+        (see plan_from_contours for the keyword arguments). timings["model"]: the sampling ms
+        ("sample" for a corridor source), "model_load" on the call that loaded it."""
         t0 = time.perf_counter()
-        image = self.validate_image(image)
         cmd = self.validate_command(command)
-        if self.corridor_source is None:
-            raise RuntimeError(
-                "CorridorPlanner.plan(image, ...) needs a corridor source: construct the planner with "
-                "corridor_source=callable(image, command) -> (K, 50, 2) contours (the learned model is not "
-                "wired in yet), or call plan_from_contours(contours, command, speed=...)")
+        load_ms = 0.0
+        if self.corridor_source is None and self.policy is None:
+            tl = time.perf_counter()
+            self.load_model()  # first call only; sets the rig from the model unless one was given
+            load_ms = _ms(tl)
+        image = self.validate_image(image)
+        self.validate_speed(speed)
         t1 = time.perf_counter()
-        contours = self.corridor_source(image, cmd)
+        if self.corridor_source is not None:
+            contours = self.corridor_source(image, cmd)
+        else:
+            contours = self.sample_contours(image, cmd)
         sample_ms = _ms(t1)
+        self._frame += 1
         plan = self.plan_from_contours(contours, cmd, speed=speed, target_speed=target_speed,
                                        elapsed_s=elapsed_s, ego_motion=ego_motion, context=context)
-        plan.timings["validate"] = plan.timings.get("validate", 0.0) + (t1 - t0) * 1e3
-        plan.timings["sample"] = sample_ms
+        plan.timings["validate"] = plan.timings.get("validate", 0.0) + (t1 - t0) * 1e3 - load_ms
+        plan.timings["model" if self.corridor_source is None else "sample"] = sample_ms
+        if load_ms:
+            plan.timings["model_load"] = load_ms
         plan.timings["total"] = _ms(t0)
         return plan
 
@@ -385,7 +474,7 @@ _DEFAULT: CorridorPlanner | None = None
 
 
 def default_planner() -> CorridorPlanner:
-    """The module's shared planner (default rig and config, no corridor source yet)."""
+    """The module's shared planner (default config; the shipped model, loaded on first use)."""
     global _DEFAULT
     if _DEFAULT is None:
         _DEFAULT = CorridorPlanner()

@@ -99,10 +99,16 @@ def test_bad_inputs_raise_clear_errors(rig, contours):
         pl.plan_from_contours(contours, "turn_left", speed=5.0, ego_motion=(0.0, float("nan"), 0.0))
 
 
-def test_plan_without_a_corridor_source_says_so(rig):
-    with pytest.raises(RuntimeError, match="corridor source"):
-        CorridorPlanner(rig).plan(_image(rig), "follow_lane", speed=5.0)
-    with pytest.raises(RuntimeError, match="corridor source"):
+def test_plan_without_a_checkpoint_says_so(rig, tmp_path, monkeypatch):
+    import corridor_planner.planner as planner_mod
+    import perception.policy as pp
+
+    with pytest.raises(FileNotFoundError, match="no ContourDiff checkpoint"):
+        CorridorPlanner(rig, checkpoint=tmp_path / "missing").plan(_image(rig), "follow_lane", speed=5.0)
+    # the one-shot plan() uses the shipped checkpoint by default
+    monkeypatch.setattr(pp, "DEFAULT_CHECKPOINT", tmp_path / "not_shipped")
+    monkeypatch.setattr(planner_mod, "_DEFAULT", None)
+    with pytest.raises(FileNotFoundError, match="not_shipped"):
         plan(_image(rig), "follow_lane", speed=5.0)
 
 
