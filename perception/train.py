@@ -335,10 +335,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--lr", type=float, default=TrainConfig.lr)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--val-interval", type=int, default=TrainConfig.val_interval)
+    ap.add_argument("--prediction-type", choices=("epsilon", "sample"), default=SchedulerConfig.prediction_type,
+                    help="what the denoiser predicts: the noise (the paper) or x0")
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
     cfg = TrainConfig(method=args.method, iters=args.iters, batch=args.batch, lr=args.lr, seed=args.seed,
-                      val_interval=args.val_interval)
+                      val_interval=args.val_interval,
+                      scheduler=SchedulerConfig(prediction_type=args.prediction_type))
     try:
         ck = train(args.data, args.out, cfg, progress=not args.quiet)
     except (ValueError, FileNotFoundError) as e:
