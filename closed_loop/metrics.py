@@ -66,3 +66,35 @@ def time_to_collision(ego, others, horizon: float = 10.0) -> float:
         if ttc < best and ttc <= horizon:
             best = ttc
     return best
+
+
+def footprint_time_to_collision(ego, others, horizon: float = 5.0, dt: float = 0.1,
+                                max_range: float = 80.0) -> float:
+    """Time (s) until the ego's and another vehicle's rectangles (LENGTH x WIDTH, sim frame) first
+    overlap when both keep their current velocity vectors and headings; 0 when they overlap now,
+    inf when none does within `horizon` s. Unlike `time_to_collision` it does not fire for
+    vehicles passing side by side in adjacent lanes."""
+    times = np.arange(0.0, horizon + 1e-9, dt)
+    pe, ve = np.asarray(ego.position, dtype=np.float64), np.asarray(ego.velocity, dtype=np.float64)
+    he = float(ego.heading)
+    ae = np.array([[math.cos(he), math.sin(he)], [-math.sin(he), math.cos(he)]])  # ego axes (rows)
+    half_e = np.array([ego.LENGTH / 2, ego.WIDTH / 2])
+    best = math.inf
+    for o in others:
+        if o is ego:
+            continue
+        po = np.asarray(o.position, dtype=np.float64)
+        if np.linalg.norm(po - pe) > max_range:
+            continue
+        ho = float(o.heading)
+        ao = np.array([[math.cos(ho), math.sin(ho)], [-math.sin(ho), math.cos(ho)]])
+        half_o = np.array([o.LENGTH / 2, o.WIDTH / 2])
+        d = (po - pe)[None, :] + times[:, None] * (np.asarray(o.velocity, dtype=np.float64) - ve)[None, :]  # (T, 2)
+        sep = np.zeros(len(times), dtype=bool)
+        for axis in np.vstack([ae, ao]):  # separating-axis test on the four box axes
+            r = np.abs(ae @ axis) @ half_e + np.abs(ao @ axis) @ half_o
+            sep |= np.abs(d @ axis) > r
+        hit = np.nonzero(~sep)[0]
+        if len(hit):
+            best = min(best, float(times[hit[0]]))
+    return best

@@ -1,0 +1,104 @@
+"""Ground-truth corridors (closed_loop.oracle) in known scenes."""
+import numpy as np
+import pytest
+import shapely
+from highway_env.vehicle.kinematics import Vehicle
+from shapely.geometry import Polygon
+
+from closed_loop.frames import sim_to_ego
+from closed_loop.oracle import CorridorOracle, OracleConfig
+from closed_loop.scenarios import SCENARIOS, make_env
+
+
+def _place_ahead(env, distance, lane_offset=0, speed=0.0):
+    """A vehicle `distance` m ahead of the ego's centre on its lane (+lane_offset lanes)."""
+    u = env.unwrapped
+    ego = u.vehicle
+    a, b, k = ego.lane_index
+    lane = u.road.network.get_lane((a, b, k + lane_offset))
+    s = lane.local_coordinates(ego.position)[0] + distance
+    v = Vehicle(u.road, lane.position(s, 0.0), lane.heading_at(s), speed)
+    u.road.vehicles.append(v)
+    return v
+
+
+@pytest.fixture
+def empty_highway():
+    env = make_env(SCENARIOS["highway"], "follow_lane", 3, traffic=0.0)
+    yield env
+    env.close()
+
+
+def test_lane_ahead_is_in_the_corridor(empty_highway):
+    env = empty_highway
+    cor = CorridorOracle(env, "follow_lane", SCENARIOS["highway"]).corridor(env)
+    poly = Polygon(cor.polygon)
+    assert poly.is_valid and cor.cut_by == -1 and cor.kind == "lane"
+    # the lane centre from behind the ego to 45 m ahead, and the lane's width (4 m) around it
+    xs = np.arange(-4.0, 45.0, 1.0)
+    assert shapely.contains_xy(poly, xs, np.zeros_like(xs)).all()
+    assert shapely.contains_xy(poly, xs, np.full_like(xs, 1.9)).all()
+    assert shapely.contains_xy(poly, xs, np.full_like(xs, -1.9)).all()
+    assert not shapely.contains_xy(poly, xs, np.full_like(xs, 2.2)).any()  # not the next lane
+    assert cor.length_ahead >= 115.0  # 5 s at 25 m/s, capped at 120 m
+
+
+def test_corridor_stops_before_a_vehicle_in_the_lane(empty_highway):
+    env = empty_highway
+    _place_ahead(env, 30.0)
+    _place_ahead(env, 12.0, lane_offset=-1)  # in the next lane: does not cut
+    oracle = CorridorOracle(env, "follow_lane", SCENARIOS["highway"], OracleConfig(cut_margin_m=1.0))
+    cor = oracle.corridor(env)
+    poly = Polygon(cor.polygon)
+    rear = 30.0 - 2.5
+    assert cor.cut_kind == "footprint"
+    assert rear - 1.0 - 1e-6 <= cor.length_ahead <= rear - 1.0 + 1e-6
+    assert shapely.contains_xy(poly, 20.0, 0.0)
+    assert not shapely.contains_xy(poly, rear - 0.5, 0.0)
+    # its footprint never overlaps the corridor
+    v = env.unwrapped.road.vehicles[-2]
+    from closed_loop.metrics import vehicle_corners_sim
+    foot = Polygon(sim_to_ego(vehicle_corners_sim(v), env.unwrapped.vehicle.position, env.unwrapped.vehicle.heading))
+    assert poly.intersection(foot).area == 0.0
+    # the lane baseline does not see it
+    lane = CorridorOracle(env, "follow_lane", SCENARIOS["highway"], OracleConfig(cut=False)).corridor(env)
+    assert lane.cut_by == -1 and shapely.contains_xy(Polygon(lane.polygon), 35.0, 0.0)
+
+
+def test_lane_change_corridor_joins_the_target_lane():
+    env = make_env(SCENARIOS["highway"], "change_lane_left", 3, traffic=0.0)
+    cor = CorridorOracle(env, "change_lane_left", SCENARIOS["highway"]).corridor(env)
+    assert cor.kind == "lane_change"
+    poly = Polygon(cor.polygon)
+    assert shapely.contains_xy(poly, 0.0, 0.0)  # starts at the ego, in its lane
+    far = cor.centre[cor.sigma > 0.9 * cor.sigma.max()]
+    assert np.allclose(far[:, 1], 4.0, atol=0.05)  # ends on the centre of the lane to the LEFT (y_ego > 0)
+    assert shapely.contains_xy(poly, far[:-1, 0], far[:-1, 1] + 1.9).all()
+    # blocked target lane (a car right beside the ego): wait in the current lane
+    env2 = make_env(SCENARIOS["highway"], "change_lane_left", 3, traffic=0.0)
+    _place_ahead(env2, 2.0, lane_offset=-1, speed=float(env2.unwrapped.vehicle.speed))
+    wait = CorridorOracle(env2, "change_lane_left", SCENARIOS["highway"]).corridor(env2)
+    assert wait.kind == "lane_change_wait" and np.allclose(wait.centre[:, 1], 0.0, atol=1e-6)
+    env2.close()
+    env.close()
+
+
+def test_intersection_route_corridor_turns_left():
+    env = make_env(SCENARIOS["intersection"], "turn_left", 0, traffic=0.0)
+    u = env.unwrapped
+    oracle = CorridorOracle(env, "turn_left", SCENARIOS["intersection"],
+                            OracleConfig(ahead_min_m=90.0, ahead_max_m=90.0))
+    assert [ln[:2] for ln in oracle.path.lanes] == [("o0", "ir0"), ("ir0", "il1"), ("il1", "o1")]
+    cor = oracle.corridor(env)
+    poly = Polygon(cor.polygon)
+    # points of the route's lanes (approach, junction arc, exit) in the ego frame are inside
+    pts = []
+    for idx in oracle.path.lanes:
+        lane = u.road.network.get_lane(idx)
+        pts += [lane.position(s, 0.0) for s in np.linspace(0.0, lane.length, 15)]
+    ego = u.vehicle
+    p = sim_to_ego(np.array(pts), ego.position, ego.heading)
+    keep = (p[:, 0] > -3.0) & (np.linalg.norm(p, axis=1) < 60.0)
+    assert keep.sum() > 10 and shapely.contains_xy(poly.buffer(1e-6), p[keep, 0], p[keep, 1]).all()
+    assert cor.centre[-1, 1] > 10.0  # it turns to the left (y_ego > 0)
+    env.close()

@@ -1,0 +1,90 @@
+"""`python -m closed_loop.run`: short episodes write the JSON, plot and video with the expected keys."""
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from closed_loop.run import main
+
+KEYS = {"config", "outcome", "collision", "collision_kind", "offroad", "offroad_steps", "command_completed",
+        "steps", "min_ttc_s", "progress_m", "jerk_rms_mps3", "latency_ms", "cpu_ms", "fallbacks",
+        "fallback_reasons", "statuses", "latencies_ms", "trace", "plans", "driven_xy"}
+CONFIG_KEYS = {"command", "seed", "planner", "traffic", "faults", "scenario", "scenario_class", "max_steps",
+               "policy_hz", "simulation_hz"}
+
+
+def _read(path):
+    rec = json.loads(path.read_text())
+    assert KEYS <= set(rec), KEYS - set(rec)
+    assert CONFIG_KEYS <= set(rec["config"]), CONFIG_KEYS - set(rec["config"])
+    assert {"p50", "p95", "max", "mean"} <= set(rec["latency_ms"])
+    return rec
+
+
+@pytest.mark.parametrize("planner,command", [("expert", "turn_right"), ("oracle", "change_lane_left")])
+def test_run_writes_json_and_plot(tmp_path, capsys, planner, command):
+    out = tmp_path / "ep.json"
+    rc = main(["--command", command, "--seed", "2", "--planner", planner, "--max-steps", "6", "--json", str(out),
+               "--torch-threads", "0"])
+    assert rc == 0
+    rec = _read(out)
+    assert rec["config"]["planner"] == planner and rec["config"]["max_steps"] == 6
+    assert rec["steps"] == len(rec["trace"]) == len(rec["latencies_ms"]) <= 6
+    assert rec["outcome"] in ("step_limit", "success", "collision")
+    assert (tmp_path / "ep_trajectories.png").stat().st_size > 1000
+    text = capsys.readouterr().out
+    for word in ("outcome:", "collision:", "footprint off-road:", "command completed:", "min time-to-collision:",
+                 "planner latency: p50", "fallbacks:"):
+        assert word in text
+    if planner == "oracle":
+        assert rec["plans"] and len(rec["plans"][0]["xy"]) > 2  # planned trajectories for the plot
+
+
+def test_run_video(tmp_path):
+    cv2 = pytest.importorskip("cv2")
+    out = tmp_path / "ep.mp4"
+    assert main(["--command", "go_straight", "--planner", "oracle", "--max-steps", "3", "--video", str(out),
+                 "--faults", "noise:5", "--torch-threads", "0"]) == 0
+    cap = cv2.VideoCapture(str(out))
+    n, w, h = int(cap.get(cv2.CAP_PROP_FRAME_COUNT)), int(cap.get(3)), int(cap.get(4))
+    assert n == 4 and w > 2 * h  # camera + top-down side by side; 3 steps and the end state
+    assert (tmp_path / "ep_trajectories.png").exists()
+
+
+@pytest.fixture(scope="module")
+def tiny_checkpoint(tmp_path_factory):
+    from perception.camera import default_rig
+    from perception.checkpoint import save_checkpoint
+    from perception.diffusion import SchedulerConfig
+    from perception.model import ContourDiff, ModelConfig
+
+    small = ModelConfig(d_model=32, n_heads=2, n_layers=2, enc_channels=(8, 16, 16, 16))
+    torch.manual_seed(0)
+    m = ContourDiff(small).eval()
+    for p in m.head.parameters():
+        torch.nn.init.normal_(p, std=0.1)
+    folder = tmp_path_factory.mktemp("ck") / "tiny"
+    cfg = {"method": "contourdiff", "model": small.to_dict(), "scheduler": SchedulerConfig().to_dict(),
+           "rig": default_rig().to_dict(), "sampling": {"k": 3, "steps": 2}}
+    save_checkpoint(folder, m.state_dict(), cfg, extra={"templates": torch.zeros(6, 50, 2)})
+    return folder
+
+
+def test_run_contourdiff_with_any_checkpoint(tmp_path, tiny_checkpoint):
+    out = tmp_path / "cd.json"
+    rc = main(["--command", "turn_left", "--planner", "contourdiff", "--checkpoint", str(tiny_checkpoint),
+               "--max-steps", "3", "--json", str(out), "--faults", "blank:0.5", "--torch-threads", "0"])
+    assert rc == 0
+    rec = _read(out)
+    assert rec["steps"] == 3 and rec["config"]["checkpoint"] == str(tiny_checkpoint)
+    # random weights: whatever the corridors, every step is either planned or a counted fallback
+    assert sum(rec["statuses"].values()) == 3
+    assert all(np.isfinite(s["action"]).all() for s in rec["trace"])
+
+
+def test_missing_checkpoint_is_a_clear_error(tmp_path, capsys):
+    rc = main(["--command", "turn_left", "--planner", "contourdiff", "--checkpoint", str(tmp_path / "nope")])
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert "checkpoint not found" in err and "--checkpoint" in err and "oracle" in err
