@@ -13,7 +13,13 @@ $(STAMP): pyproject.toml
 
 setup: $(STAMP)
 
+# the closed-loop demo: ContourDiff (shipped checkpoint) + MPC drives a left turn in highway-env
 demo: $(STAMP)
+	$(BIN)/python -m closed_loop.run --command turn_left --seed 7 --video out/demo_turn_left.mp4 --json out/demo_turn_left.json
+	@echo "video: out/demo_turn_left.mp4, summary: out/demo_turn_left.json"
+
+# a small expert data collection with the paper's labels, and a picture of them
+demo-data: $(STAMP)
 	$(BIN)/python -m closed_loop.collect --out out/demo_data --episodes 6 --seed 1000 --workers 2
 	$(BIN)/python -m perception.viz --data out/demo_data --out out/demo_grid.png
 	@echo "overlay grid written to out/demo_grid.png"
@@ -21,4 +27,4 @@ demo: $(STAMP)
 test: $(STAMP)
 	$(BIN)/python -m pytest
 
-.PHONY: setup demo test
+.PHONY: setup demo demo-data test
