@@ -96,10 +96,10 @@ class MPCConfig:
     sqp_extra_iters: int = 1  # more iterations when the rollout leaves the corridor
     violation_tol_m: float = 0.01  # footprint depth outside the polygon counted as a violation
     verify_iters: int = 2  # re-solves with the offending body points' bounds tightened
-    verify_stop_iters: int = 2  # then re-solves with the stop line before the first offending stage
     verify_margin_m: float = 0.02  # tightening beyond the measured depth
     verify_slack_m: float = 0.03  # ... only where the QP planned at most this much slack there
-    verify_stop_back_m: float = 0.5  # the moved stop line keeps the centre this far before that stage
+    verify_brake: bool = True  # still outside: brake along the planned path (when that is inside)
+    verify_rate_relax: float = 4.0  # outside within the first hard_stages: rate limits x this there
     relinearize_on_rollout: bool = True  # linearise around the rollout of the last controls
     trust_a: float = 3.0  # trust region of one SQP step on a (m/s^2); <= 0: none
     trust_delta: float = 0.1  # ... and on delta (rad)
@@ -432,6 +432,25 @@ def stop_line(cor: Corridor, v0: float, a_prev: float, cfg: MPCConfig) -> StopLi
     return StopLine(nominal, cfg.a_stop, False, nominal)
 
 
+def admissible_speed(cor: Corridor, a_prev: float, cfg: MPCConfig, v_hi: float = 60.0) -> float:
+    """The largest speed (m/s) from which the car can still stop inside the corridor (the stop line
+    of `stop_line` is then not an overrun), for the current acceleration a_prev."""
+    nominal = float(cor.usable_length) - cfg.stop_margin_m
+    room = nominal - cfg.length_m / 2 - cfg.overrun_margin_m
+    if room <= 0.0:
+        return 0.0
+    lo, hi = 0.0, float(v_hi)
+    if braking_distance(hi, a_prev, cfg) <= room:
+        return hi
+    for _ in range(40):
+        mid = 0.5 * (lo + hi)
+        if braking_distance(mid, a_prev, cfg) <= room:
+            lo = mid
+        else:
+            hi = mid
+    return lo
+
+
 def stage_data(cor: Corridor, X: np.ndarray, cfg: MPCConfig, target_speed: float,
                s_pts_guess: np.ndarray | None = None, stop: StopLine | None = None,
                tight: np.ndarray | None = None) -> StageData:
@@ -740,7 +759,8 @@ class LinearMPCQP:
         self._wdu = np.array([cfg.w_da, cfg.w_ddelta])
         self._wu = np.array([cfg.w_a, cfg.w_delta])
 
-    def values_step(self, x0, u_prev, A, B, F, Xbar, Ubar, sd: StageData, hard_stages: int, trust=None):
+    def values_step(self, x0, u_prev, A, B, F, Xbar, Ubar, sd: StageData, hard_stages: int, trust=None,
+                    rate_relax: tuple[int, float] | None = None):
         """The step-form QP data at z_bar = (Xbar, Ubar, 0, 0), in this structure's CSC order:
         -> (Px, q, Ax, l, u, J_bar) for min 1/2 dz'P dz + q'dz s.t. l <= A dz <= u, where q is
         the cost gradient at z_bar and l, u the bounds minus the rows' values at z_bar (all
@@ -806,8 +826,14 @@ class LinearMPCQP:
         rv = dU.ravel()  # row values: u_0 - 0 for the first row pair (its bound holds u_prev)
         rv0 = rv.copy()
         rv0[:NU] = ub[:NU] - u_prev  # row 0 is u_0 itself, bounded by u_prev +- rate
-        l[self.row_rate] = self._lr - rv0
-        u[self.row_rate] = self._ur - rv0
+        lr, ur = self._lr, self._ur
+        if rate_relax is not None:  # (stages, factor): wider rate limits for the first stages
+            lr, ur = lr.copy(), ur.copy()
+            m = NU * min(int(rate_relax[0]), T)
+            lr[:m] *= rate_relax[1]
+            ur[:m] *= rate_relax[1]
+        l[self.row_rate] = lr - rv0
+        u[self.row_rate] = ur - rv0
         vb = Xs[:, 3]
         l[self.row_cap] = -vb
         u[self.row_cap] = np.minimum(sd.v_cap, cfg.v_max) - vb
@@ -916,6 +942,54 @@ def braking_trajectory(x0: np.ndarray, u_prev: np.ndarray, cfg: MPCConfig) -> tu
     return X, U
 
 
+def rate_feasible(U: np.ndarray, u_prev: np.ndarray, cfg: MPCConfig) -> np.ndarray:
+    """U (T, 2) clipped into the input bounds and, stage by stage, into the rate limits from u_prev."""
+    lo = np.array([cfg.a_min, -cfg.delta_max])
+    hi = np.array([cfg.a_max, cfg.delta_max])
+    r = np.array([cfg.jerk_max, cfg.delta_rate_max]) * cfg.dt
+    out = np.clip(np.asarray(U, dtype=np.float64), lo, hi)
+    prev = np.asarray(u_prev, dtype=np.float64)
+    du = np.diff(np.vstack([prev[None], out]), axis=0)
+    if np.all(np.abs(du) <= r + 1e-12):
+        return out
+    for k in range(len(out)):
+        out[k] = np.clip(out[k], np.maximum(prev - r, lo), np.minimum(prev + r, hi))
+        prev = out[k]
+    return out
+
+
+def brake_along_path(x0: np.ndarray, u_prev: np.ndarray, X: np.ndarray, U: np.ndarray, cfg: MPCConfig):
+    """Brake as hard as allowed (jerk-limited ramp from u_prev's acceleration to a_min) while
+    steering as the planned trajectory (X, U) does at the same distance travelled: for the
+    kinematic bicycle the path depends on the steering per distance only, so the car follows the
+    planned path and stops on it after its braking distance. Returns (states, controls)."""
+    T, dt = cfg.horizon, cfg.dt
+    d_plan = np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(X[:, 0]), np.diff(X[:, 1])))])
+    Xb = np.empty((T + 1, NX))
+    Xb[0] = x0
+    Xb[0, 3] = max(0.0, Xb[0, 3])
+    Ub = np.zeros((T, NU))
+    a = float(np.clip(u_prev[0], cfg.a_min, cfg.a_max))
+    d_prev = float(np.clip(u_prev[1], -cfg.delta_max, cfg.delta_max))
+    dist = 0.0
+    rate = cfg.delta_rate_max * dt
+    for k in range(T):
+        a = max(cfg.a_min, a - cfg.jerk_max * dt)
+        v = Xb[k, 3]
+        ak = a if v + a * dt >= 0.0 else -v / dt
+        # the planned steering at this stage's mid distance (stage j of the plan covers
+        # d_plan[j]..d_plan[j+1])
+        d_mid = dist + 0.5 * max(0.0, v * dt + 0.5 * ak * dt * dt)
+        j = int(np.clip(np.searchsorted(d_plan, d_mid, side="right") - 1, 0, T - 1))
+        dk = float(np.clip(U[j, 1], d_prev - rate, d_prev + rate))
+        Ub[k] = (ak, dk)
+        Xb[k + 1] = bicycle_step(Xb[k], Ub[k], dt, cfg.wheelbase_m)
+        Xb[k + 1, 3] = max(0.0, Xb[k + 1, 3])
+        dist += float(np.hypot(*(Xb[k + 1, :2] - Xb[k, :2])))
+        d_prev = dk
+    return Xb, Ub
+
+
 def initial_guess(x0: np.ndarray, cor: Corridor, cfg: MPCConfig, target_speed: float,
                   stop: StopLine | None = None):
     """Cold start: drive along the centre line at a feasible speed profile with feed-forward steering."""
@@ -1001,23 +1075,27 @@ class OsqpMPC:
         return dict(eps_abs=c.eps_abs, eps_rel=c.eps_rel, max_iter=c.max_iter, polishing=c.polish, verbose=False,
                     warm_starting=True, adaptive_rho=True, check_termination=5, rho=c.osqp_rho)
 
-    def build(self, x0, u_prev, Xbar, Ubar, sd: StageData, hard_stages: int) -> tuple[QPData, np.ndarray, np.ndarray]:
-        """The step-form QP at the linearisation point (Xbar, Ubar); also returns Px, Ax data."""
+    def build(self, x0, u_prev, Xbar, Ubar, sd: StageData, hard_stages: int,
+              relax: float = 1.0) -> tuple[QPData, np.ndarray, np.ndarray]:
+        """The step-form QP at the linearisation point (Xbar, Ubar); also returns Px, Ax data.
+        relax > 1: the first hard_stages' rate limits are that much wider and there is no trust
+        region (footprint verification: the car must get back inside at once)."""
         A, B, F = linearize_fast(Xbar[:-1], Ubar, self.cfg.dt, self.cfg.wheelbase_m)
-        trust = None if self.cfg.trust_a <= 0 else (self.cfg.trust_a, self.cfg.trust_delta)
-        Px, q, Ax, l, u, J = self.qp.values_step(x0, u_prev, A, B, F, Xbar, Ubar, sd, hard_stages, trust)
+        trust = None if (self.cfg.trust_a <= 0 or relax > 1.0) else (self.cfg.trust_a, self.cfg.trust_delta)
+        Px, q, Ax, l, u, J = self.qp.values_step(x0, u_prev, A, B, F, Xbar, Ubar, sd, hard_stages, trust,
+                                                  (max(1, self.cfg.hard_stages), relax) if relax > 1.0 else None)
         cs = self.cfg.cost_scale
         self.qp.last_const = 0.0
         zb = self.qp.pack(Xbar, Ubar)
         return QPData(Px, q, Ax, l, u, zb, J * cs, self.qp), Px, Ax
 
     def solve_qp(self, x0, u_prev, Xbar, Ubar, sd: StageData, hard_stages: int, z_warm=None,
-                 dual_shift: int = 0):
+                 dual_shift: int = 0, relax: float = 1.0):
         """One QP at the linearisation (Xbar, Ubar) -> (z (absolute), OSQP result).
 
         z_warm: primal warm start (absolute); dual_shift: stages the previous duals are moved by
-        (a new frame: the guess was shifted by that many stages)."""
-        qd, Px, Ax = self.build(x0, u_prev, Xbar, Ubar, sd, hard_stages)
+        (a new frame: the guess was shifted by that many stages); relax: see build()."""
+        qd, Px, Ax = self.build(x0, u_prev, Xbar, Ubar, sd, hard_stages, relax)
         self.last_qp = qd
         if self._prob is None:
             self._prob = self._osqp.OSQP()
@@ -1212,6 +1290,7 @@ class _SQPState:
     status: str = ""
     obj: float = float("nan")
     relaxed: bool = False
+    rate_relax: float = 1.0  # > 1: first stages' rate limits widened, no trust region
 
 
 class MPC:
@@ -1312,17 +1391,30 @@ class MPC:
                         res.status = "ok_soft"
                     res.info["hard_relaxed"] = True
             if res is None:
-                return self._brake(x0, u_prev, corridor, f"infeasible:{self._fail_status}", t0)
+                return self._brake(x0, u_prev, corridor, f"infeasible:{self._fail_status}", t0, guess)
             return res
         except Exception as e:  # never raise to the caller
             return self._brake(x0, u_prev, corridor, f"error:{type(e).__name__}:{e}", t0)
 
-    def _brake(self, x0, u_prev, corridor, reason, t0) -> MPCResult:
-        X, U = braking_trajectory(x0, u_prev, self.cfg)
+    def _brake(self, x0, u_prev, corridor, reason, t0, guess=None) -> MPCResult:
+        """The braking fallback: full braking holding the steering, or braking along the guess's
+        path or along the corridor's centre line (when the corridor is usable), whichever leaves
+        the corridor least."""
+        cfg = self.cfg
+        X, U = braking_trajectory(x0, u_prev, cfg)
         depth = None
         try:
             if corridor is not None and not corridor.polygon.is_empty:
-                depth = footprint_violation(X, corridor.polygon, self.cfg.length_m, self.cfg.width_m)
+                depth = footprint_violation(X, corridor.polygon, cfg.length_m, cfg.width_m)
+                if depth.max() > cfg.violation_tol_m and corridor.ok:
+                    paths = [] if guess is None else [guess]
+                    paths.append(initial_guess(x0, corridor, cfg, float(x0[3])))
+                    for Xg, Ug in paths:
+                        Ug = rate_feasible(np.asarray(Ug, dtype=np.float64), u_prev, cfg)
+                        Xb, Ub = brake_along_path(x0, u_prev, np.asarray(Xg), Ug, cfg)
+                        db = footprint_violation(Xb, corridor.polygon, cfg.length_m, cfg.width_m)
+                        if db.max() < depth.max():
+                            X, U, depth = Xb, Ub, db
         except Exception:
             depth = None
         self._prev = (X, U, None)
@@ -1337,7 +1429,8 @@ class MPC:
             n_it = cfg.sqp_iters_cold if self.backend == "osqp" else cfg.casadi_outer_cold
         else:
             Xq, Uq = (np.array(a, dtype=np.float64) for a in guess)
-            Uq = np.clip(Uq, [cfg.a_min, -cfg.delta_max], [cfg.a_max, cfg.delta_max])
+            # inside the input and rate limits from u_prev (the trust region then meets them)
+            Uq = rate_feasible(Uq, u_prev, cfg)
             n_it = cfg.sqp_iters_warm if self.backend == "osqp" else cfg.casadi_outer_warm
             if cfg.relinearize_on_rollout:
                 Xq, Uq = rollout_clamped(x0, Uq, cfg.dt, cfg.wheelbase_m)
@@ -1367,36 +1460,39 @@ class MPC:
         if depth is None:
             depth = footprint_violation(st.X, cor.polygon, cfg.length_m, cfg.width_m)
         # verification of the true footprint (corners and edges against the polygon): where the
-        # rollout still leaves the corridor, the bounds of the offending body points are tightened
-        # by the measured depth and the QP re-solved; if that does not do, the stop line is moved
-        # before the first offending stage (the car slows down and stops inside)
-        n_verify, n_stop, verify_stop = 0, 0, None
+        # rollout still leaves the corridor although the QP planned to stay inside (linearisation
+        # or bound-representation error), the offending body points' bounds are tightened by the
+        # measured depth and the QP re-solved; where it cannot stay inside at this state (slack
+        # used), the car brakes along the planned path and stops before the first offending stage
+        n_verify, verify_stop = 0, None
         tol = cfg.violation_tol_m
-        while depth.max() > tol and not stop.overrun and n_verify + n_stop < cfg.verify_iters + cfg.verify_stop_iters:
+        relaxed_rates = False
+        while depth.max() > tol and not stop.overrun and n_verify < cfg.verify_iters:
             bad = depth > tol
+            k0 = int(np.argmax(bad))
             planned = float(np.max(st.sc[bad[1:]])) if st.sc is not None else 0.0
-            if n_verify < cfg.verify_iters and planned <= cfg.verify_slack_m:
-                # the QP planned to stay inside: linearisation / bound-representation error
-                n_verify += 1
-                st.tight = self._tightening(cor, st.X, depth, st.tight)
-            else:
-                # the QP itself could not stay inside (too tight at this state): stop before it
-                n_verify = cfg.verify_iters
-                n_stop += 1
-                s_c, _ = cor.project(st.X[:, :2])
-                k0 = int(np.argmax(bad))
-                s_new = max(float(s_c[max(k0 - 1, 0)]), 0.0) + cfg.length_m / 2 - cfg.verify_stop_back_m
-                s_min = cfg.length_m / 2 + braking_distance(float(x0[3]), float(u_prev[0]), cfg) + cfg.overrun_margin_m
-                s_new = max(s_new, s_min)
-                if s_new >= st.stop.s_front - 1e-3:
-                    break  # it cannot stop any earlier
-                st.stop = StopLine(s_new, abs(cfg.a_min), False, stop.s_nominal)
-                st.tight = None
-                verify_stop = s_new
+            early = k0 <= max(1, cfg.hard_stages) and self.backend == "osqp" and cfg.verify_rate_relax > 1.0
+            if planned > cfg.verify_slack_m and not (early and not relaxed_rates):
+                break
+            n_verify += 1
+            X_old, U_old, d_old = st.X, st.Uq, depth
+            if early and not relaxed_rates:
+                # outside within the first stages: the steering must change faster than its comfort
+                # rate (safety first; highway-env's actions have no rate limit)
+                relaxed_rates, st.rate_relax = True, cfg.verify_rate_relax
+            st.tight = self._tightening(cor, st.X, depth, st.tight)
             if self._sqp_iteration(st) != "ok":
                 break
             depth = footprint_violation(st.X, cor.polygon, cfg.length_m, cfg.width_m)
-        n_verify += n_stop
+            if depth.max() > d_old.max():  # keep the better one
+                st.X, st.Uq, depth = X_old, U_old, d_old
+        if depth.max() > tol and not stop.overrun and cfg.verify_brake:
+            Xb, Ub = brake_along_path(x0, u_prev, st.X, st.Uq, cfg)
+            db = footprint_violation(Xb, cor.polygon, cfg.length_m, cfg.width_m)
+            if db.max() < depth.max():
+                s_c, _ = cor.project(Xb[-1:, :2])
+                verify_stop = float(s_c[0]) + cfg.length_m / 2
+                st.X, st.Uq, depth = Xb, Ub, db
         X, Uq, sc, sv = st.X, st.Uq, st.sc, st.sv
         self._prev = (X.copy(), Uq.copy(), None)
         max_sc = float(np.max(sc)) if sc is not None else 0.0
@@ -1411,6 +1507,7 @@ class MPC:
                                "qp_rollout_gap_m": self._qp_gap, "stop_line_m": st.stop.s_front,
                                "overrun": stop.overrun, "corridor_stop_m": stop.s_nominal,
                                "verify_iterations": n_verify, "verify_stop_m": verify_stop,
+                               "braked_along_path": verify_stop is not None, "rates_relaxed": relaxed_rates,
                                "corridor_slack": None if sc is None else np.asarray(sc).copy(),
                                "speed_slack": None if sv is None else np.asarray(sv).copy()})
 
@@ -1429,7 +1526,7 @@ class MPC:
             shift = self._pending_shift if first else 0
             if first and st.cold:
                 self.impl._y = None  # cold start: no duals to reuse
-            z, res = self.impl.solve_qp(st.x0, st.u_prev, st.Xq, st.Uq, sd, hard_k, z_warm, shift)
+            z, res = self.impl.solve_qp(st.x0, st.u_prev, st.Xq, st.Uq, sd, hard_k, z_warm, shift, st.rate_relax)
             st.status = str(res.info.status)
             st.total_iter += int(res.info.iter)
             # max_iter: the iterate is used (real-time iteration); the rollout's footprint is

@@ -158,7 +158,15 @@ def test_solver_errors_become_braking(turn_corridor):
     mpc.impl.solve_qp = boom
     out = mpc.solve(turn_corridor, 12.0, 12.0)
     assert out.status.startswith("braking:error") and not out.ok
+    assert np.all(np.diff(out.states[:, 3]) <= 1e-9) and out.states[-1, 3] == pytest.approx(0.0, abs=1e-9)
+    # braking straight on would leave the turn; the fallback brakes along the corridor instead
     X, U = braking_trajectory(np.array([0, 0, 0, 12.0]), np.zeros(2), MPCConfig())
+    from corridor_planner.mpc import footprint_violation
+    straight = footprint_violation(X, turn_corridor.polygon).max()
+    assert straight > 0.1 and out.max_violation_m < straight
+    # on a straight corridor the fallback is the plain full braking
+    cor = build_corridor(corridor_polygon(path_poses("straight", 50.0), 1.5))
+    out = mpc.solve(cor, 12.0, 12.0)
     assert np.allclose(out.states, X)
 
 
@@ -179,3 +187,56 @@ def test_warm_start_cuts_iterations(turn_corridor):
 
     warm, cold = run(True), run(False)
     assert warm < 0.85 * cold, (warm, cold)
+
+
+def test_rollout_never_reverses():
+    from corridor_planner.mpc import rollout_clamped
+
+    X, U = rollout_clamped(np.array([0.0, 0.0, 0.0, 1.0]), np.tile([-5.0, 0.1], (20, 1)), 0.15)
+    assert np.all(X[:, 3] >= -1e-12) and X[-1, 3] == pytest.approx(0.0, abs=1e-12)
+    assert np.abs(rollout(X[0], U, 0.15) - X).max() < 1e-12  # the returned controls are the applied ones
+    assert U[0, 0] == -5.0 and U[-1, 0] == pytest.approx(0.0)
+
+
+def test_admissible_speed_is_the_largest_stoppable_one(straight_corridor):
+    from corridor_planner.mpc import admissible_speed
+
+    cfg = MPCConfig()
+    short = build_corridor(corridor_polygon(path_poses("straight", 18.0), 1.5))
+    v = admissible_speed(short, 0.0, cfg)
+    assert 3.0 < v < 15.0
+    assert not stop_line(short, v - 1e-3, 0.0, cfg).overrun and stop_line(short, v + 0.05, 0.0, cfg).overrun
+
+
+def test_brake_along_path_stays_on_the_plan(turn_corridor):
+    from corridor_planner.mpc import brake_along_path
+    from shapely.geometry import LineString, Point
+
+    cfg = MPCConfig()
+    r = MPC(cfg).solve(turn_corridor, 8.0, 8.0)
+    Xb, Ub = brake_along_path(r.states[0], np.zeros(2), r.states, r.controls, cfg)
+    assert np.all(np.diff(Xb[:, 3]) <= 1e-9) and Xb[-1, 3] == pytest.approx(0.0, abs=1e-9)
+    line = LineString(r.states[:, :2])
+    assert max(line.distance(Point(p)) for p in Xb[:, :2]) < 0.05  # on the planned path
+
+
+def test_too_tight_turn_is_verified_and_braked_inside():
+    """A 4 m radius turn is tighter than the bicycle can follow at 8 m/s: the footprint check after
+    the solve finds the plan outside; the MPC then brakes along its path and stops inside."""
+    cor = build_corridor(corridor_polygon(path_poses("left_turn", 40.0, radius_m=4.0, lead_in_m=8.0), 1.3))
+    unverified = MPC(MPCConfig(verify_iters=0, verify_brake=False)).solve(cor, 8.0, 8.0)
+    assert unverified.max_violation_m > 0.05
+    r = MPC(MPCConfig()).solve(cor, 8.0, 8.0)
+    assert r.ok and r.max_violation_m <= 0.01 and r.info["braked_along_path"]
+    assert r.states[-1, 3] == pytest.approx(0.0, abs=1e-6)
+
+
+def test_local_projection_matches_the_global_one(turn_corridor):
+    rng = np.random.default_rng(0)
+    s = rng.uniform(-1.0, turn_corridor.s[-1] + 3.0, 300)
+    g = turn_corridor.interp(s)
+    nrm = np.stack([-np.sin(g["heading"]), np.cos(g["heading"])], 1)
+    pts = g["centre"] + rng.uniform(-1.5, 1.5, (300, 1)) * nrm
+    s_ref, e_ref = turn_corridor.project(pts)
+    s_loc, e_loc = turn_corridor.project_local(pts, s + rng.normal(0.0, 1.5, 300))
+    assert np.abs(s_loc - s_ref).max() < 1e-6 and np.abs(e_loc - e_ref).max() < 1e-6
