@@ -232,8 +232,11 @@ class Corridor:
         segs = self.__dict__.get("_seg_cache")
         if segs is None:
             D = np.diff(C, axis=0)
-            segs = self.__dict__["_seg_cache"] = (D, np.maximum((D * D).sum(1), 1e-12))
-        D, L2s = segs
+            lo_t = np.zeros(len(D))
+            hi_t = np.ones(len(D))
+            lo_t[0], hi_t[-1] = -np.inf, np.inf  # beyond the ends: along the end tangents
+            segs = self.__dict__["_seg_cache"] = (D, np.maximum((D * D).sum(1), 1e-12), lo_t, hi_t)
+        D, L2s, LOT, HIT = segs
         s_out = np.asarray(s0, dtype=np.float64).reshape(-1).copy()
         e_out = np.zeros(len(p))
         todo = np.arange(len(p))
@@ -247,7 +250,7 @@ class Corridor:
             L2 = L2s[cand]
             r = pp[:, None, :] - a
             t = (r[..., 0] * d[..., 0] + r[..., 1] * d[..., 1]) / L2
-            t = np.maximum(np.minimum(t, np.where(cand == nS - 2, np.inf, 1.0)), np.where(cand == 0, -np.inf, 0.0))
+            t = np.maximum(np.minimum(t, HIT[cand]), LOT[cand])
             qx = r[..., 0] - t * d[..., 0]
             qy = r[..., 1] - t * d[..., 1]
             j = np.argmin(qx * qx + qy * qy, axis=1)

@@ -469,9 +469,15 @@ def stage_data(cor: Corridor, X: np.ndarray, cfg: MPCConfig, target_speed: float
     c, s_ = np.cos(Xs[:, 2]), np.sin(Xs[:, 2])
     bx = Xs[:, 0, None] + c[:, None] * B[None, :, 0] - s_[:, None] * B[None, :, 1]  # (T, P+F)
     by = Xs[:, 1, None] + s_[:, None] * B[None, :, 0] + c[:, None] * B[None, :, 1]
+    nB = len(B)
     if s_pts_guess is not None and np.shape(s_pts_guess) == (T, 1 + nP + nF):
-        s_c, _ = cor.project_local(Xs[:, :2], s_pts_guess[:, 0])
-        est_b = s_pts_guess[:, 1:]
+        # centre and body points in one local projection from the previous assignment
+        q = np.empty((T, 1 + nB, 2))
+        q[:, 0] = Xs[:, :2]
+        q[:, 1:, 0], q[:, 1:, 1] = bx, by
+        s_q, _ = cor.project_local(q.reshape(-1, 2), s_pts_guess[:, :1 + nB].ravel())
+        s_q = s_q.reshape(T, 1 + nB)
+        s_c, s_b = s_q[:, 0], s_q[:, 1:]
     else:
         # the guess's own path length from the ego (the centre line starts at the ego)
         seg = np.hypot(np.diff(X[:, 0]), np.diff(X[:, 1]))
@@ -479,8 +485,8 @@ def stage_data(cor: Corridor, X: np.ndarray, cfg: MPCConfig, target_speed: float
         fc = cor.interp_fields(s_c)
         tcx, tcy = np.cos(fc[:, 2]), np.sin(fc[:, 2])
         est_b = s_c[:, None] + (bx - fc[:, 0, None]) * tcx[:, None] + (by - fc[:, 1, None]) * tcy[:, None]
-    s_b, _ = cor.project_local(np.stack([bx.ravel(), by.ravel()], 1), est_b[:, :len(B)].ravel())
-    s_b = s_b.reshape(T, len(B))
+        s_b, _ = cor.project_local(np.stack([bx.ravel(), by.ravel()], 1), est_b[:, :nB].ravel())
+        s_b = s_b.reshape(T, nB)
     if f_is_c:
         s_b = np.concatenate([s_b, np.repeat(s_c[:, None], nF, 1)], 1)
         bx = np.concatenate([bx, np.repeat(Xs[:, 0, None], nF, 1)], 1)
