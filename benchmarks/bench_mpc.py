@@ -21,7 +21,10 @@ logged action of the previous frame). Two speed modes:
   frames are counted as `overruns` and their violations shown separately.
 Footprint violations: the returned trajectory's true 5 m x 2 m rectangles checked against the
 corridor polygon with shapely (deeper than 1 cm): `footprint_violations` (all planned frames),
-`footprint_violations_excluding_overrun`, `overruns`.
+`footprint_violations_excluding_overrun`, `overruns`; each violating frame is listed with the
+depth by which the expert's own logged future footprint leaves the same polygon
+(`expert_depth_m`: the corridor is narrower than the path the label was made of where > 0), and
+`footprint_violations_where_expert_fits` counts the violations in corridors that hold the expert.
 Solve times: wall clock (perf_counter) and CPU time (thread_time) of MPC.solve (geometry,
 linearisation, OSQP matrix updates, solve, rollout, footprint verification), warm-started solves.
 plan_* timings: CorridorPlanner.plan_from_contours with K candidates (the label contour and K-1
@@ -74,12 +77,26 @@ def load_episodes(path: Path):
                         "scenario": meta["scenario"], "scenario_class": meta["scenario_class"],
                         "contour": z["contour"], "valid": z["valid"], "speed": z["ego_speed"],
                         "command": z["command"], "step": z["step"], "dt": float(meta.get("dt", 0.1)),
-                        "action": z["action"], "pose": z["ego_pose"], "file": f})
+                        "action": z["action"], "pose": z["ego_pose"], "future": z["future_pose"], "file": f})
     return eps
 
 
 def pct(x, q):
     return float(np.percentile(np.asarray(x, dtype=float), q)) if len(x) else float("nan")
+
+
+def expert_depth(ep, t: int, cor, horizon_s: float) -> float:
+    """How far (m) the expert's own logged future footprint (the one the label was made of) leaves
+    the corridor polygon over horizon_s: > 0 where the corridor is narrower than the path the
+    expert drove (the 50-point contour's chords, rasterisation, the blind zone near the car)."""
+    from corridor_planner.mpc import footprint_violation
+    from perception.geometry import world_to_ego
+
+    pose, fut = ep["pose"][t], ep["future"][t]
+    n = max(1, min(len(fut), int(round(horizon_s / ep["dt"]))))
+    xy = world_to_ego(fut[:n, :2], pose)
+    F = np.concatenate([np.zeros((1, 3)), np.concatenate([xy, (fut[:n, 2] - pose[2])[:, None]], 1)], 0)
+    return float(footprint_violation(F, cor.polygon).max())
 
 
 def logged_control(ep, t: int) -> np.ndarray:
@@ -152,7 +169,8 @@ def run_mpc(eps, backend: str, mode: str, max_solves: int, cfg: MPCConfig):
             if depth.max() > VIOLATION_TOL_M:
                 bad.append({"episode": ep["name"], "frame": int(t), "status": res.status, "depth_m": round(float(depth.max()), 4),
                             "first_stage": int(np.argmax(depth > VIOLATION_TOL_M)), "speed": round(v, 2),
-                            "overrun": bool(res.info.get("overrun"))})
+                            "overrun": bool(res.info.get("overrun")),
+                            "expert_depth_m": round(expert_depth(ep, t, cor, cfg.horizon * cfg.dt), 4)})
             lateral.append(lat)
             any_depth.append(float(depth.max()))
             overrun_flags.append(bool(res.info.get("overrun")))
@@ -181,6 +199,10 @@ def run_mpc(eps, backend: str, mode: str, max_solves: int, cfg: MPCConfig):
         "speed_capped_frames": int(n_capped),
         "braked_along_path": int(n_braked),
         "unusable_corridor_brakes": int(n_unusable),
+        # violations (overruns excluded) in frames whose corridor holds the expert's own future
+        # footprint: those are the planner's; the others' corridors are narrower than the car's path
+        "footprint_violations_where_expert_fits": int(sum(1 for b in bad if not b["overrun"]
+                                                          and b["expert_depth_m"] <= VIOLATION_TOL_M)),
         "violating_frames": [b for b in bad if not b["overrun"]][:50],
     }
 
@@ -307,11 +329,13 @@ def main(argv=None):
         "footprint_violations": osqp_closed["footprint_violations"],
         "footprint_violations_excluding_overrun": osqp_closed["footprint_violations_excluding_overrun"],
         "overruns": osqp_closed["overruns"],
+        "footprint_violations_where_expert_fits": osqp_closed["footprint_violations_where_expert_fits"],
         "footprint_lateral_max_depth_m": osqp_closed["footprint_lateral_max_depth_m"],
         "speed_capped_frames": osqp_closed["speed_capped_frames"],
         "recorded_speed_footprint_violations": osqp_rec["footprint_violations"],
         "recorded_speed_footprint_violations_excluding_overrun": osqp_rec["footprint_violations_excluding_overrun"],
         "recorded_speed_overruns": osqp_rec["overruns"],
+        "recorded_speed_footprint_violations_where_expert_fits": osqp_rec["footprint_violations_where_expert_fits"],
         "casadi_footprint_violations_excluding_overrun": cas.get("footprint_violations_excluding_overrun"),
         "footprint_violation_tol_m": VIOLATION_TOL_M,
         "plan_p95_ms": plans["plan_p95_ms"], "plan_median_ms": plans["plan_median_ms"],
