@@ -52,7 +52,8 @@ class TrainConfig:
     threads: int = 2
     photometric_jitter: float = 0.1
     model: ModelConfig = field(default_factory=ModelConfig)
-    scheduler: SchedulerConfig = field(default_factory=SchedulerConfig)
+    # x0 prediction: measured better than the paper's epsilon for few-step DDIM (README)
+    scheduler: SchedulerConfig = field(default_factory=lambda: SchedulerConfig(prediction_type="sample"))
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -335,7 +336,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--lr", type=float, default=TrainConfig.lr)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--val-interval", type=int, default=TrainConfig.val_interval)
-    ap.add_argument("--prediction-type", choices=("epsilon", "sample"), default=SchedulerConfig.prediction_type,
+    ap.add_argument("--prediction-type", choices=("epsilon", "sample"), default="sample",
                     help="what the denoiser predicts: the noise (the paper) or x0")
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
