@@ -62,10 +62,11 @@ def summarize(rows: list[dict]) -> dict:
 
 
 def pick_frames(ds: CorridorDataset, max_frames: int | None) -> list[int]:
-    valid = [i for i in range(len(ds)) if ds.index[i] is not None]
-    if max_frames is None or max_frames >= len(valid):
-        return valid
-    return [valid[j] for j in np.linspace(0, len(valid) - 1, max_frames).round().astype(int)]
+    """Indices of `max_frames` frames spread evenly over the dataset (all of them if None)."""
+    n = len(ds)
+    if max_frames is None or max_frames >= n:
+        return list(range(n))
+    return np.linspace(0, n - 1, max_frames).round().astype(int).tolist()
 
 
 def markdown(res: dict) -> str:

@@ -140,16 +140,12 @@ class _Method:
 
     def __init__(self, cfg: TrainConfig, train_set: dict):
         self.cfg = cfg
+        self.model = self.new_model()
+        self.templates = None
         if cfg.method == "contourdiff":
-            self.model = ContourDiff(cfg.model)
             self.model.normalizer.fit(train_set["contour"])
             self.templates = command_templates(train_set["contour"], train_set["command"])
             self.sched = DDPMScheduler(cfg.scheduler)
-        else:
-            from perception.baselines import BaselineConfig, MaskDiffusionNet, SegmentationNet
-            bc = BaselineConfig()
-            self.model = SegmentationNet(bc) if cfg.method == "segmentation" else MaskDiffusionNet(bc, cfg.scheduler)
-            self.templates = None
 
     def new_model(self) -> torch.nn.Module:
         if self.cfg.method == "contourdiff":

@@ -29,12 +29,18 @@ def _place(vehicle, ego, x, y, yaw=0.0):
     vehicle.heading = -(pose[2] + yaw)
 
 
-def test_vehicle_lands_where_the_camera_model_predicts():
+def _one_other_vehicle():
+    """A highway scene reduced to the ego and one other vehicle, with a plain camera."""
     env = _env(vehicles_count=1)
     ego, other = env.vehicle, [v for v in env.road.vehicles if v is not env.vehicle][0]
     env.road.vehicles = [ego, other]
     cam = FrontCamera()
     cam.reset(env.road, 0)
+    return env, ego, other, cam
+
+
+def test_vehicle_lands_where_the_camera_model_predicts():
+    env, ego, other, cam = _one_other_vehicle()
     for x, y in [(15.0, 0.0), (12.0, 4.0), (9.0, -5.0), (3.0, 9.0)]:
         _place(other, ego, x, y)
         f = cam.render(env.road, ego)
@@ -54,11 +60,7 @@ def test_vehicle_lands_where_the_camera_model_predicts():
 
 
 def test_vehicle_behind_or_beside_the_camera_is_clipped():
-    env = _env(vehicles_count=1)
-    ego, other = env.vehicle, [v for v in env.road.vehicles if v is not env.vehicle][0]
-    env.road.vehicles = [ego, other]
-    cam = FrontCamera()
-    cam.reset(env.road, 0)
+    env, ego, other, cam = _one_other_vehicle()
     _place(other, ego, -12.0, 0.0)
     assert not cam.render(env.road, ego).obstacle_mask.any()
     _place(other, ego, 0.0, 3.5)  # straddles the camera's plane on the left: only the left camera sees it
