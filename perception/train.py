@@ -1,6 +1,6 @@
 """Train ContourDiff (or a baseline) on a dataset made by `closed_loop.collect`.
 
-    python -m perception.train --data DIR --out RUN [--method contourdiff|segmentation|mask_diffusion]
+    python -m perception.train --data DIR [DIR ...] --out RUN [--method contourdiff|segmentation|mask_diffusion]
                                [--iters N] [--batch B] [--seed S]
 
 RUN/ gets: metrics.csv (validation figures during training), state.safetensors + state.json
@@ -14,6 +14,7 @@ import argparse
 import csv
 import json
 import math
+import os
 import sys
 import time
 from dataclasses import asdict, dataclass, field
@@ -59,24 +60,36 @@ class TrainConfig:
         return asdict(self)
 
 
-def load_split(data_dir: str, cfg: TrainConfig):
-    """-> (train arrays, val arrays, dataset meta). Arrays: images (F,H,W,3) uint8 tensor, contours (F,N,2),
-    commands (F,), masks/obstacle/road (val only), scenario class per frame."""
-    ds = CorridorDataset(data_dir, only_valid=True, cache_episodes=1)
-    n_ep = len(ds.files)
-    val_eps = {e for e in range(n_ep) if e % cfg.val_every_nth_episode == cfg.val_every_nth_episode - 1}
-    if not val_eps and n_ep >= 2:
-        val_eps = {n_ep - 1}
-    if n_ep < 2:
-        val_eps = set()
+def _as_dirs(data_dirs) -> list[str]:
+    dirs = [data_dirs] if isinstance(data_dirs, (str, os.PathLike)) else list(data_dirs)
+    if not dirs:
+        raise ValueError("no dataset folder given")
+    return [str(d) for d in dirs]
+
+
+def load_split(data_dirs, cfg: TrainConfig):
+    """-> (train arrays, val arrays, dataset meta) over one or several dataset folders (concatenated;
+    each folder is split by episode on its own). Arrays: images (F,H,W,3) uint8 tensor, contours
+    (F,N,2) normalized, commands (F,), masks/obstacle/road (val only), scenario class per frame."""
     keys = ("image", "contour", "command") + (("mask",) if cfg.method != "contourdiff" else ())
     out = {"train": {k: [] for k in keys},
            "val": {k: [] for k in ("image", "contour", "command", "mask", "road_mask", "obstacle_mask", "scenario")}}
-    for i in tqdm(range(len(ds)), desc="load", unit="fr", file=sys.stderr, mininterval=2):
-        d = ds[i]
-        part = "val" if d["episode"] in val_eps else "train"
-        for k in out[part]:
-            out[part][k].append(d[k])
+    split = {"episodes": 0, "val_episodes": {}}
+    for data_dir in _as_dirs(data_dirs):
+        ds = CorridorDataset(data_dir, only_valid=True, cache_episodes=1)
+        n_ep = len(ds.files)
+        val_eps = {e for e in range(n_ep) if e % cfg.val_every_nth_episode == cfg.val_every_nth_episode - 1}
+        if not val_eps and n_ep >= 2:
+            val_eps = {n_ep - 1}
+        if n_ep < 2:
+            val_eps = set()
+        for i in tqdm(range(len(ds)), desc=f"load {data_dir}", unit="fr", file=sys.stderr, mininterval=2):
+            d = ds[i]
+            part = "val" if d["episode"] in val_eps else "train"
+            for k in out[part]:
+                out[part][k].append(d[k])
+        split["episodes"] += n_ep
+        split["val_episodes"][data_dir] = sorted(val_eps)
     res = {}
     for part, arrs in out.items():
         if not arrs["image"]:
@@ -92,7 +105,7 @@ def load_split(data_dir: str, cfg: TrainConfig):
                 r[k] = np.stack(arrs[k])
             r["scenario"] = arrs["scenario"]
         res[part] = r
-    return res["train"], res["val"], {"episodes": n_ep, "val_episodes": sorted(val_eps)}
+    return res["train"], res["val"], split
 
 
 def command_templates(contours: torch.Tensor, commands: torch.Tensor) -> torch.Tensor:
@@ -212,24 +225,29 @@ def validate(method: _Method, model: torch.nn.Module, val: dict, rig_dict: dict)
             "val_offroad_overlap": float(a[:, 2].mean())}
 
 
-def train(data_dir: str, run_dir: str, cfg: TrainConfig, progress: bool = True, stop_at: int | None = None) -> Path:
-    """Train (or resume) into run_dir; returns the checkpoint folder. `stop_at` ends this run early
-    at that step, as a kill right after a checkpoint would (tests, time-boxed runs)."""
+def train(data_dir, run_dir: str, cfg: TrainConfig, progress: bool = True, stop_at: int | None = None) -> Path:
+    """Train (or resume) into run_dir on one dataset folder or a list of them; returns the checkpoint
+    folder. `stop_at` ends this run early at that step, as a kill right after a checkpoint would
+    (tests, time-boxed runs). A resumed run may be given more data (only --iters and the data may
+    change on resume)."""
     if cfg.method not in METHODS:
         raise ValueError(f"unknown method {cfg.method!r}; expected one of {', '.join(METHODS)}")
     torch.set_num_threads(cfg.threads)
     run = Path(run_dir)
     run.mkdir(parents=True, exist_ok=True)
     state_json = run / "state.json"
-    train_set, val_set, split = load_split(data_dir, cfg)
+    data_dirs = _as_dirs(data_dir)
+    train_set, val_set, split = load_split(data_dirs, cfg)
     if train_set is None:
-        raise ValueError(f"{data_dir} has no valid frames to train on")
+        raise ValueError(f"{', '.join(data_dirs)}: no valid frames to train on")
     if cfg.method != "contourdiff":
         from perception.baselines import lowres_target
         train_set["lowres"] = torch.from_numpy(lowres_target(train_set.pop("mask")))
-    has_manifest = (Path(data_dir) / "manifest.json").exists()
-    first_ep = CorridorDataset(data_dir, episodes=[0]).meta[0]
+    first_ep = CorridorDataset(data_dirs[0], episodes=[0]).meta[0]
     rig_dict = first_ep["rig"]
+    for other in data_dirs[1:]:
+        if CorridorDataset(other, episodes=[0]).meta[0]["rig"] != rig_dict:
+            raise ValueError(f"{other} was recorded with another camera rig than {data_dirs[0]}")
 
     torch.manual_seed(cfg.seed)
     method = _Method(cfg, train_set)
@@ -258,7 +276,9 @@ def train(data_dir: str, run_dir: str, cfg: TrainConfig, progress: bool = True, 
         "train": cfg.to_dict(), "rig": rig_dict, "label": first_ep.get("label"),
         "image_normalisation": {"mean": list(cfg.model.image_mean), "std": list(cfg.model.image_std),
                                 "input": "RGB uint8 / 255"},
-        "data": {"dir": str(data_dir), "manifest_sha256": manifest_hash(data_dir) if has_manifest else None,
+        "data": {"dirs": data_dirs,
+                 "manifest_sha256": {d: manifest_hash(d) if (Path(d) / "manifest.json").exists() else None
+                                     for d in data_dirs},
                  "frames_train": int(len(train_set["image"])),
                  "frames_val": 0 if val_set is None else int(len(val_set["image"])), **split},
     }
@@ -324,7 +344,7 @@ def train(data_dir: str, run_dir: str, cfg: TrainConfig, progress: bool = True, 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m perception.train", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--data", required=True)
+    ap.add_argument("--data", required=True, nargs="+", help="one or more dataset folders (concatenated)")
     ap.add_argument("--out", required=True)
     ap.add_argument("--method", default="contourdiff", choices=METHODS)
     ap.add_argument("--iters", type=int, default=TrainConfig.iters)

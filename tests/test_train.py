@@ -28,7 +28,7 @@ def test_resume_after_kill_gives_the_same_weights(tiny_dataset, tmp_path):
     sb = load_tensors(tmp_path / "b" / "state.safetensors")
     assert all(torch.equal(sa[k], sb[k]) for k in sa if k.startswith("model."))
     # the checkpoint carries what inference needs
-    assert ca["rig"]["cameras"][0]["intrinsics"]["width"] == 128 and "manifest_sha256" in ca["data"]
+    assert ca["rig"]["cameras"][0]["intrinsics"]["width"] == 128 and str(tiny_dataset) in ca["data"]["manifest_sha256"]
     assert (tmp_path / "a" / "metrics.csv").exists()
     assert not list(tmp_path.rglob("*.tmp"))
 
@@ -47,3 +47,15 @@ def test_baselines_train_and_load(tiny_dataset, tmp_path, method):
     assert cfg["method"] == method
     img = torch.zeros(1, 96, 384, 3, dtype=torch.uint8)
     assert net.predict_masks(img, k=2).shape == (1, 2, 96, 384)
+
+
+def test_several_dataset_folders_are_concatenated(tiny_dataset, tmp_path):
+    from perception.train import load_split
+    one, val1, _ = load_split(str(tiny_dataset), _cfg())
+    two, val2, split = load_split([str(tiny_dataset), str(tiny_dataset)], _cfg())
+    assert len(two["image"]) == 2 * len(one["image"])
+    assert torch.equal(two["contour"][len(one["image"]):], one["contour"])
+    assert split["episodes"] == 4 and len(split["val_episodes"]) == 1  # one entry per distinct folder
+    ck = train([str(tiny_dataset), str(tiny_dataset)], str(tmp_path / "m"), _cfg(iters=1), progress=False)
+    _, cfg, _ = load_checkpoint(ck)
+    assert cfg["data"]["dirs"] == [str(tiny_dataset)] * 2 and cfg["data"]["frames_train"] == len(two["image"])
