@@ -113,6 +113,14 @@ class MPCConfig:
     cost_scale: float = 1e-3  # the QP's objective is multiplied by this (OSQP's dual tolerance is absolute)
     max_iter_retries: int = 1  # a QP not converged at max_iter continues this many times more
     accept_prim_res: float = 5e-2  # a solve stopped at max_iter is used when its primal residual is this small
+    # real-time budget of one warm-started solve, in OSQP (ADMM) iterations summed over its QPs
+    # (deterministic, unlike a wall-clock deadline; ~0.01 ms each here): a further SQP iteration,
+    # max_iter retry or verification re-solve only runs with the iterations left, and not at all
+    # when fewer than budget_min_qp_iters are left (then the footprint check and the braking
+    # fallback decide, as for any other iterate). 0: no budget. Cold starts are not budgeted.
+    iter_budget_warm: int = 300
+    budget_min_qp_iters: int = 25
+    max_qps_warm: int = 0  # at most this many QPs per warm solve (0: no limit)
     # CasADi
     ipopt_tol: float = 1e-7
     casadi_outer_cold: int = 3
@@ -1068,6 +1076,7 @@ class OsqpMPC:
         self._prob = None
         self.last_qp: QPData | None = None
         self.setups = 0
+        self._max_iter_set = cfg.max_iter
         self._y: np.ndarray | None = None
 
     def reset_warm_start(self):
@@ -1096,16 +1105,18 @@ class OsqpMPC:
         return QPData(Px, q, Ax, l, u, zb, J * cs, self.qp), Px, Ax
 
     def solve_qp(self, x0, u_prev, Xbar, Ubar, sd: StageData, hard_stages: int, z_warm=None,
-                 dual_shift: int = 0, relax: float = 1.0):
+                 dual_shift: int = 0, relax: float = 1.0, max_iter: int | None = None):
         """One QP at the linearisation (Xbar, Ubar) -> (z (absolute), OSQP result).
 
         z_warm: primal warm start (absolute); dual_shift: stages the previous duals are moved by
-        (a new frame: the guess was shifted by that many stages); relax: see build()."""
+        (a new frame: the guess was shifted by that many stages); relax: see build(); max_iter:
+        the ADMM iterations this QP may use in all (its retries included; default: the config's)."""
         qd, Px, Ax = self.build(x0, u_prev, Xbar, Ubar, sd, hard_stages, relax)
         self.last_qp = qd
         if self._prob is None:
             self._prob = self._osqp.OSQP()
             self._prob.setup(qd.P, qd.q, qd.A, qd.l, qd.u, **self.settings())
+            self._max_iter_set = self.cfg.max_iter
             self.setups += 1
         else:
             self._prob.update(Px=Px, Ax=Ax, q=qd.q, l=qd.l, u=qd.u)
@@ -1118,11 +1129,22 @@ class OsqpMPC:
             elif not self.cfg.warm_duals:
                 y = np.zeros(self.qp.m)
             self._prob.warm_start(x=z_warm - qd.z_bar, y=y)
+        cap = self.cfg.max_iter * (1 + self.cfg.max_iter_retries) if max_iter is None else int(max_iter)
+        first = min(self.cfg.max_iter, cap)
+        if first != self._max_iter_set:
+            self._prob.update_settings(max_iter=first)
+            self._max_iter_set = first
         res = self._prob.solve(raise_error=False)
         total = int(res.info.iter)
         for _ in range(self.cfg.max_iter_retries):  # hard QP: keep iterating from where it stopped
             if res.info.status_val != 7 or res.info.prim_res <= self.cfg.accept_prim_res:
                 break
+            more = min(self.cfg.max_iter, cap - total)
+            if more < self.cfg.budget_min_qp_iters:
+                break
+            if more != self._max_iter_set:
+                self._prob.update_settings(max_iter=more)
+                self._max_iter_set = more
             res = self._prob.solve(raise_error=False)
             total += int(res.info.iter)
         res.info.iter = total
@@ -1297,6 +1319,21 @@ class _SQPState:
     obj: float = float("nan")
     relaxed: bool = False
     rate_relax: float = 1.0  # > 1: first stages' rate limits widened, no trust region
+    budget: int = 0  # ADMM iterations this solve may use (0: unlimited)
+    max_qps: int = 0  # QPs this solve may run (0: unlimited)
+    budget_spent: bool = False  # an iteration was skipped for the budget
+
+    def may_iterate(self, min_iters: int) -> bool:
+        """Whether one more QP fits the budget (the first QP always runs)."""
+        if self.it == 0:
+            return True
+        ok = (not self.budget or self.budget - self.total_iter >= min_iters) and \
+             (not self.max_qps or self.it < self.max_qps)
+        self.budget_spent |= not ok
+        return ok
+
+    def qp_iters(self) -> int | None:
+        return None if not self.budget else self.budget - self.total_iter
 
 
 class MPC:
@@ -1444,10 +1481,12 @@ class MPC:
         if iterations is not None:
             n_it = max(1, int(iterations))
         st = _SQPState(cor=cor, x0=x0, vt=vt, u_prev=u_prev, hard=hard, stop=stop, cold=guess is None,
-                       Xq=Xq, Uq=Uq, X=Xq, Xz=Xq)
+                       Xq=Xq, Uq=Uq, X=Xq, Xz=Xq,
+                       budget=0 if guess is None or self.backend != "osqp" else cfg.iter_budget_warm,
+                       max_qps=0 if guess is None or self.backend != "osqp" else cfg.max_qps_warm)
         max_it = n_it + cfg.sqp_extra_iters
         depth = None
-        while st.it < max_it:
+        while st.it < max_it and st.may_iterate(cfg.budget_min_qp_iters):
             r = self._sqp_iteration(st)
             if r == "fail":
                 return None
@@ -1473,7 +1512,8 @@ class MPC:
         n_verify, verify_stop = 0, None
         tol = cfg.violation_tol_m
         relaxed_rates = False
-        while depth.max() > tol and not stop.overrun and n_verify < cfg.verify_iters:
+        while depth.max() > tol and not stop.overrun and n_verify < cfg.verify_iters and \
+                st.may_iterate(cfg.budget_min_qp_iters):
             bad = depth > tol
             k0 = int(np.argmax(bad))
             planned = float(np.max(st.sc[bad[1:]])) if st.sc is not None else 0.0
@@ -1513,6 +1553,7 @@ class MPC:
                                "qp_rollout_gap_m": self._qp_gap, "stop_line_m": st.stop.s_front,
                                "overrun": stop.overrun, "corridor_stop_m": stop.s_nominal,
                                "verify_iterations": n_verify, "verify_stop_m": verify_stop,
+                               "budget_spent": st.budget_spent,
                                "braked_along_path": verify_stop is not None, "rates_relaxed": relaxed_rates,
                                "corridor_slack": None if sc is None else np.asarray(sc).copy(),
                                "speed_slack": None if sv is None else np.asarray(sv).copy()})
@@ -1532,9 +1573,11 @@ class MPC:
             shift = self._pending_shift if first else 0
             if first and st.cold:
                 self.impl._y = None  # cold start: no duals to reuse
-            z, res = self.impl.solve_qp(st.x0, st.u_prev, st.Xq, st.Uq, sd, hard_k, z_warm, shift, st.rate_relax)
+            z, res = self.impl.solve_qp(st.x0, st.u_prev, st.Xq, st.Uq, sd, hard_k, z_warm, shift, st.rate_relax,
+                                        max_iter=st.qp_iters())
             st.status = str(res.info.status)
             st.total_iter += int(res.info.iter)
+            st.budget_spent |= bool(st.budget) and st.total_iter >= st.budget
             # max_iter: the iterate is used (real-time iteration); the rollout's footprint is
             # verified like every other solution
             usable = res.info.status_val in (1, 2) or (

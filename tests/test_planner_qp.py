@@ -240,3 +240,24 @@ def test_local_projection_matches_the_global_one(turn_corridor):
     s_ref, e_ref = turn_corridor.project(pts)
     s_loc, e_loc = turn_corridor.project_local(pts, s + rng.normal(0.0, 1.5, 300))
     assert np.abs(s_loc - s_ref).max() < 1e-6 and np.abs(e_loc - e_ref).max() < 1e-6
+
+
+@pytest.mark.parametrize("budget", [60, 300])
+def test_warm_solves_keep_to_the_iteration_budget(budget):
+    """The real-time budget caps the ADMM iterations of every warm solve (QPs, retries and
+    verification re-solves together); a tight budget still returns a plan held inside the corridor
+    (verified, braking along the path where the iterate is not good enough)."""
+    cor0 = build_corridor(corridor_polygon(path_poses("left_turn", 40.0, radius_m=4.0, lead_in_m=8.0), 1.3))
+    mpc = MPC(MPCConfig(iter_budget_warm=budget))
+    r = mpc.solve(cor0, 8.0, 8.0)
+    cor, spent = cor0, []
+    for _ in range(6):
+        m = tuple(float(np.interp(0.1, r.times, r.states[:, i])) for i in range(3))
+        v = float(np.interp(0.1, r.times, r.states[:, 3]))
+        cor = cor.transformed(*m)
+        r = mpc.solve(cor, v, 8.0, u_prev=r.controls[0], guess=mpc.shifted_guess(m, 0.1))
+        assert r.iterations <= budget, r.iterations
+        assert r.max_violation_m <= 0.01
+        spent.append(r.info.get("budget_spent", False))
+    if budget == 60:
+        assert any(spent)  # this turn needs more than 60 iterations somewhere: the budget acted
