@@ -154,14 +154,19 @@ class Block(nn.Module):
         k, v = self.kv2(img_tokens).chunk(2, -1)
         return self._heads(k), self._heads(v)
 
-    def forward(self, x, kv=None):
+    def forward(self, x, kv=None, per_image: int = 1):
+        """x: (S, L, D) tokens; kv: this block's image keys/values, (S / per_image, heads, L_img,
+        d_head) each: sample i attends to image i // per_image (its queries are stacked along the
+        length axis, which is exact for attention and copies no image tokens)."""
         B, L, D = x.shape
         q, k, v = self.qkv(self.n1(x)).chunk(3, -1)
         a = F.scaled_dot_product_attention(self._heads(q), self._heads(k), self._heads(v))
         x = x + self.o1(a.transpose(1, 2).reshape(B, L, D))
         if self.cross and kv is not None:
-            q2 = self._heads(self.q2(self.n2(x)))
-            a = F.scaled_dot_product_attention(q2, kv[0], kv[1])
+            q2 = self.q2(self.n2(x))  # (S, L, D)
+            if per_image > 1:
+                q2 = q2.reshape(B // per_image, per_image * L, D)
+            a = F.scaled_dot_product_attention(self._heads(q2), kv[0], kv[1])  # (B', h, L', d)
             x = x + self.o2(a.transpose(1, 2).reshape(B, L, D))
         return x + self.mlp(self.n3(x))
 
@@ -172,6 +177,7 @@ class ImageContext:
 
     f8: torch.Tensor  # (B, C8, h, w)
     kv: list  # per block: (k, v) each (B, heads, L_img, d_head), or None
+    per_image: int = 1  # samples per image: sample i belongs to image i // per_image (`repeat`)
 
 
 class ContourDiff(nn.Module):
@@ -216,19 +222,33 @@ class ContourDiff(nn.Module):
 
     @staticmethod
     def select(ctx: ImageContext, index: torch.Tensor) -> ImageContext:
-        """Context rows for samples: index (S,) of the image each sample belongs to."""
+        """Context rows for samples: index (S,) of the image each sample belongs to (copies the
+        rows; `repeat` is the copy-free form of index = arange(B).repeat_interleave(k))."""
+        if ctx.per_image != 1:
+            raise ValueError("select() takes a per-image context (straight from encode)")
         kv = [None if p is None else (p[0][index], p[1][index]) for p in ctx.kv]
         return ImageContext(ctx.f8[index], kv)
+
+    @staticmethod
+    def repeat(ctx: ImageContext, k: int) -> ImageContext:
+        """The context of k samples per image (samples ordered image by image), without copying
+        the image features: denoise() samples and attends per image."""
+        if ctx.per_image != 1:
+            raise ValueError("repeat() takes a per-image context (straight from encode)")
+        return ImageContext(ctx.f8, ctx.kv, int(k))
 
     def denoise(self, x: torch.Tensor, t: torch.Tensor, ctx: ImageContext, command: torch.Tensor | None = None):
         """x: (S, N, 2) noisy contours in model (normalized) space; t: (S,) timestep indices;
         ctx: per-sample context (see `select`); command: (S,) ids 0..5 or NULL_COMMAND (None: all null)
         -> (S, N, 2) the model output (noise or x0 per the scheduler's prediction type)."""
         S, N, _ = x.shape
+        k = ctx.per_image
+        if S != ctx.f8.shape[0] * k:
+            raise ValueError(f"{S} samples for a context of {ctx.f8.shape[0]} images x {k} samples")
         pts = self.normalizer.unnormalize(x)  # image-normalized coords
-        grid = pts.clamp(-1.5, 1.5).unsqueeze(1)  # (S, 1, N, 2)
+        grid = pts.clamp(-1.5, 1.5).reshape(S // k, k, N, 2)  # each image's samples as grid rows
         feat = F.grid_sample(ctx.f8, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
-        feat = feat[:, :, 0].transpose(1, 2)  # (S, N, C8)
+        feat = feat.permute(0, 2, 3, 1).reshape(S, N, -1)  # (S, N, C8)
         temb = self.time_mlp(sinusoidal(t, self.config.d_model))
         h = self.point_feat(feat) + self.pos(pts) + self.index[None] + temb[:, None]
         if command is None:
@@ -236,5 +256,5 @@ class ContourDiff(nn.Module):
         toks = torch.stack([temb, self.cmd(command)], 1)
         z = torch.cat([toks, h], 1)
         for b, kv in zip(self.blocks, ctx.kv):
-            z = b(z, kv)
+            z = b(z, kv, k)
         return self.head(self.norm(z[:, 2:]))

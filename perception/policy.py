@@ -128,7 +128,7 @@ class ContourDiffPolicy:
         cmd = self._commands(command, B).repeat_interleave(k)
         g = torch.Generator().manual_seed(int(seed))
         m = self.model
-        ctx = m.select(m.encode(x_img), torch.arange(B).repeat_interleave(k))
+        ctx = m.repeat(m.encode(x_img), k)
         N = m.config.n_points
         sch = self.ddpm if sampler == "ddpm" else self.ddim
         T = sch.num_train_timesteps

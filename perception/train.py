@@ -187,7 +187,7 @@ class _Method:
         t = torch.randint(0, self.sched.num_train_timesteps, (x0.shape[0],), generator=g)  # the whole range
         noise = torch.randn(x0.shape, generator=g)
         xt = self.sched.add_noise(x0, noise, t)
-        ctx = model.select(model.encode(imgs), torch.arange(len(idx)).repeat_interleave(spi))
+        ctx = model.repeat(model.encode(imgs), spi)
         return torch.nn.functional.mse_loss(model.denoise(xt, t, ctx, cmd), self.sched.target(x0, noise))
 
     def predict_masks(self, model: torch.nn.Module, images: torch.Tensor, commands, k: int, seed: int,

@@ -51,6 +51,12 @@ def test_context_shared_by_samples_and_commands_matter():
     assert out.shape == (6, 50, 2)
     assert torch.allclose(out[3], alone[0], atol=1e-5)
     assert not torch.allclose(out[0], out[1])  # the command token changes the output
+    # the copy-free per-image context gives the same outputs as the copied rows
+    with torch.no_grad():
+        rep = m.denoise(x, t, m.repeat(ctx, 3), torch.tensor([0, 1, 6, 0, 1, 6]))
+    assert torch.allclose(rep, out, atol=1e-5)
+    with pytest.raises(ValueError, match="samples for a context"):
+        m.denoise(x[:5], t[:5], m.repeat(ctx, 3))
 
 
 def _policy(seed=0):
