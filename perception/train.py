@@ -258,10 +258,11 @@ def train(data_dir, run_dir: str, cfg: TrainConfig, progress: bool = True, stop_
     step, elapsed = 0, 0.0
     if state_json.exists():
         meta = json.loads(state_json.read_text())
-        same = {k: v for k, v in meta["config"].items() if k != "iters"}
-        if same != {k: v for k, v in json.loads(json.dumps(cfg.to_dict())).items() if k != "iters"}:
-            raise ValueError(f"{run} holds a run with another configuration (only --iters may change "
-                             f"on resume); use another --out")
+        free = ("iters", "threads")  # may change on resume (as may the data)
+        same = {k: v for k, v in meta["config"].items() if k not in free}
+        if same != {k: v for k, v in json.loads(json.dumps(cfg.to_dict())).items() if k not in free}:
+            raise ValueError(f"{run} holds a run with another configuration (only --iters, --threads and "
+                             f"the data may change on resume); use another --out")
         t = load_tensors(run / "state.safetensors")
         model.load_state_dict({k[6:]: v for k, v in t.items() if k.startswith("model.")})
         ema.shadow = {k[4:]: v for k, v in t.items() if k.startswith("ema.")}
@@ -352,12 +353,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--lr", type=float, default=TrainConfig.lr)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--val-interval", type=int, default=TrainConfig.val_interval)
+    ap.add_argument("--threads", type=int, default=TrainConfig.threads,
+                    help="torch threads (2 on this machine; 1 each for two runs side by side)")
     ap.add_argument("--prediction-type", choices=("epsilon", "sample"), default="sample",
                     help="what the denoiser predicts: the noise (the paper) or x0")
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
     cfg = TrainConfig(method=args.method, iters=args.iters, batch=args.batch, lr=args.lr, seed=args.seed,
-                      val_interval=args.val_interval,
+                      val_interval=args.val_interval, threads=args.threads,
                       scheduler=SchedulerConfig(prediction_type=args.prediction_type))
     try:
         ck = train(args.data, args.out, cfg, progress=not args.quiet)
