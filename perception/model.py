@@ -109,6 +109,36 @@ class ImageEncoder(nn.Module):
         return f8, self.s16(f8)
 
 
+def fuse_batchnorm(module: nn.Module) -> nn.Module:
+    """Inference copy of `module` with every BatchNorm2d that follows a Conv2d folded into that
+    convolution (eval-mode statistics; the BN becomes Identity). Same outputs to float precision,
+    fewer passes over the feature maps. The original is left untouched (training keeps its BNs)."""
+    import copy
+
+    from torch.nn.utils.fusion import fuse_conv_bn_eval
+
+    m = copy.deepcopy(module).eval()
+
+    def fold(parent: nn.Module) -> None:
+        names = list(parent._modules)
+        for i, name in enumerate(names):
+            child = parent._modules[name]
+            if isinstance(child, nn.BatchNorm2d) and i > 0:
+                prev = parent._modules[names[i - 1]]
+                if isinstance(prev, nn.Conv2d):
+                    parent._modules[names[i - 1]] = fuse_conv_bn_eval(prev, child)
+                    parent._modules[name] = nn.Identity()
+            elif child is not None:
+                fold(child)
+
+    for sub in m.modules():
+        if isinstance(sub, _ResBlock):  # c1, b1, c2, b2: registration order pairs each conv with its BN
+            sub.c1, sub.b1 = fuse_conv_bn_eval(sub.c1, sub.b1), nn.Identity()
+            sub.c2, sub.b2 = fuse_conv_bn_eval(sub.c2, sub.b2), nn.Identity()
+    fold(m)
+    return m
+
+
 def sinusoidal(t: torch.Tensor, dim: int, max_period: float = 1000.0) -> torch.Tensor:
     half = dim // 2
     freqs = torch.exp(-math.log(max_period) * torch.arange(half, dtype=torch.float32, device=t.device) / half)

@@ -29,7 +29,7 @@ from perception.camera import CameraRig
 from perception.checkpoint import load_checkpoint
 from perception.commands import COMMANDS, command_id
 from perception.diffusion import DDIMScheduler, DDPMScheduler, SchedulerConfig
-from perception.model import NULL_COMMAND, ContourDiff, ModelConfig
+from perception.model import NULL_COMMAND, ContourDiff, ModelConfig, fuse_batchnorm
 
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "checkpoints" / "contourdiff"
 
@@ -63,6 +63,7 @@ class ContourDiffPolicy:
                  templates: torch.Tensor | None = None, sampling: SamplingConfig = SamplingConfig(),
                  meta: dict | None = None):
         self.model = model.eval()
+        self._net = fuse_batchnorm(self.model)  # what predict() runs: BNs folded into the convs
         self.scheduler_config = scheduler_config
         self.ddpm = DDPMScheduler(scheduler_config)
         self.ddim = DDIMScheduler(scheduler_config)
@@ -127,7 +128,7 @@ class ContourDiffPolicy:
         B = x_img.shape[0]
         cmd = self._commands(command, B).repeat_interleave(k)
         g = torch.Generator().manual_seed(int(seed))
-        m = self.model
+        m = self._net
         ctx = m.repeat(m.encode(x_img), k)
         N = m.config.n_points
         sch = self.ddpm if sampler == "ddpm" else self.ddim

@@ -116,3 +116,22 @@ def test_checkpoint_round_trip(tmp_path):
     assert np.array_equal(pol.predict(img, 2, k=2), pol2.predict(img, 2, k=2))
     with pytest.raises(FileNotFoundError, match="not a checkpoint"):
         ContourDiffPolicy.from_checkpoint(tmp_path / "nothing")
+
+
+def test_folded_batchnorm_gives_the_same_outputs():
+    from perception.model import fuse_batchnorm
+    m = _model(3)
+    for mod in m.modules():  # non-trivial running statistics
+        if isinstance(mod, torch.nn.BatchNorm2d):
+            mod.running_mean.normal_(0.0, 0.3)
+            mod.running_var.uniform_(0.5, 2.0)
+    m.eval()
+    f = fuse_batchnorm(m)
+    assert not any(isinstance(x, torch.nn.BatchNorm2d) for x in f.modules())
+    assert any(isinstance(x, torch.nn.BatchNorm2d) for x in m.modules())  # the original is untouched
+    imgs = torch.randint(0, 255, (2, 96, 384, 3), dtype=torch.uint8)
+    x, t = torch.randn(4, 50, 2), torch.full((4,), 7)
+    with torch.no_grad():
+        a = m.denoise(x, t, m.repeat(m.encode(imgs), 2))
+        b = f.denoise(x, t, f.repeat(f.encode(imgs), 2))
+    assert torch.allclose(a, b, atol=1e-4), (a - b).abs().max()
