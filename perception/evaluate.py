@@ -105,11 +105,11 @@ def markdown(res: dict) -> str:
 
 def evaluate(data_dir: str, out_json: str, checkpoint: str | None = None, segmentation: str | None = None,
              mask_diffusion: str | None = None, max_frames: int | None = 600, k: int = 6, seed: int = 0,
-             progress: bool = True) -> dict:
+             progress: bool = True, threads: int = 2) -> dict:
     from perception.baselines import load_baseline, masks_via_contour
     from perception.viz import grid, overlay
 
-    torch.set_num_threads(2)
+    torch.set_num_threads(threads)  # 1 when the machine is shared (OpenMP threads spin when oversubscribed)
     policy = ContourDiffPolicy.from_checkpoint(checkpoint)
     rig = policy.rig
     baselines = {}
@@ -209,11 +209,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--max-frames", type=int, default=600)
     ap.add_argument("--k", type=int, default=6)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--threads", type=int, default=2, help="torch threads")
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
     try:
         res = evaluate(args.data, args.json, args.checkpoint, args.segmentation, args.mask_diffusion,
-                       args.max_frames, args.k, args.seed, not args.quiet)
+                       args.max_frames, args.k, args.seed, not args.quiet, args.threads)
     except (ValueError, FileNotFoundError) as e:
         print(f"evaluate: error: {e}", file=sys.stderr)
         return 2

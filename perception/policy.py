@@ -6,6 +6,8 @@
 Sampling variants (paper §III-C, §IV):
 - sampler "ddpm" (the paper's, all T steps) or "ddim" (deterministic, few steps; the default);
 - command conditioning: `command` per image (name/id) or None (unconditioned; the null token);
+  `SamplingConfig.command_scale` w != 1 applies classifier-free guidance (the model is trained with
+  command dropout): out = out_null + w (out_command - out_null), one batched pass for both;
 - obstacle guidance: `obstacle_masks` (B, H, W) bool; after each step the points that lie inside an
   obstacle are pushed out along the gradient of the obstacle's distance field, scaled by the
   schedule (sqrt(1 - alpha_bar) of the step reached, plus a full push at the end);
@@ -40,8 +42,9 @@ class SamplingConfig:
     steps: int = 2  # DDIM steps (x0 model: 2 steps match full DDPM within 0.01 IoU, measured)
     k: int = 6
     template_t0: int = 10  # templates: start at t = t0 of T (1-based, the paper's 10 of 50)
-    guidance_scale: float = 1.0
+    guidance_scale: float = 1.0  # obstacle guidance
     guidance_margin_px: float = 1.0
+    command_scale: float = 1.0  # classifier-free guidance weight of the command (1: plain conditioning)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -129,7 +132,8 @@ class ContourDiffPolicy:
         cmd = self._commands(command, B).repeat_interleave(k)
         g = torch.Generator().manual_seed(int(seed))
         m = self._net
-        ctx = m.repeat(m.encode(x_img), k)
+        ctx0 = m.encode(x_img)
+        ctx = m.repeat(ctx0, k)
         N = m.config.n_points
         sch = self.ddpm if sampler == "ddpm" else self.ddim
         T = sch.num_train_timesteps
@@ -167,8 +171,18 @@ class ContourDiffPolicy:
             fields = torch.from_numpy(np.stack([obstacle_fields(o) for o in om])).repeat_interleave(k, 0)
         traj = [x.clone()] if return_trajectory else None
         tl = ts.tolist()
+        w_cmd = float(s.command_scale)
+        cfg_on = w_cmd != 1.0 and bool((cmd != NULL_COMMAND).any())
+        if cfg_on:  # each image's k conditioned samples, then the same k with the null command
+            ctx2 = m.repeat(ctx0, 2 * k)
+            cmd2 = torch.cat([cmd.view(B, k), torch.full((B, k), NULL_COMMAND, dtype=torch.long)], 1).reshape(-1)
         for i, t in enumerate(tl):
-            out = m.denoise(x, torch.full((B * k,), t, dtype=torch.long), ctx, cmd)
+            if cfg_on:
+                x2 = torch.cat([x.view(B, k, N, 2)] * 2, 1).reshape(B * 2 * k, N, 2)
+                o = m.denoise(x2, torch.full((B * 2 * k,), t, dtype=torch.long), ctx2, cmd2).view(B, 2, k, N, 2)
+                out = (o[:, 1] + w_cmd * (o[:, 0] - o[:, 1])).reshape(B * k, N, 2)
+            else:
+                out = m.denoise(x, torch.full((B * k,), t, dtype=torch.long), ctx, cmd)
             if sampler == "ddpm":
                 x = sch.step(out, t, x, generator=g).prev_sample
             else:

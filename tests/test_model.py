@@ -135,3 +135,19 @@ def test_folded_batchnorm_gives_the_same_outputs():
         a = m.denoise(x, t, m.repeat(m.encode(imgs), 2))
         b = f.denoise(x, t, f.repeat(f.encode(imgs), 2))
     assert torch.allclose(a, b, atol=1e-4), (a - b).abs().max()
+
+
+def test_classifier_free_guidance_weights():
+    """w = 0 is the unconditioned sampler, w = 1 the plain conditioned one (same noise, same seed)."""
+    from dataclasses import replace
+    pol = _policy(4)
+    img = np.random.default_rng(0).integers(0, 255, (96, 384, 3), dtype=np.uint8)
+    plain = pol.predict(img, "turn_left", k=3, seed=5)
+    uncond = pol.predict(img, None, k=3, seed=5)
+    pol.sampling = replace(pol.sampling, command_scale=0.0)
+    assert np.allclose(pol.predict(img, "turn_left", k=3, seed=5), uncond, atol=1e-5)
+    pol.sampling = replace(pol.sampling, command_scale=2.0)
+    guided = pol.predict(img, "turn_left", k=3, seed=5)
+    assert not np.allclose(guided, plain, atol=1e-4)
+    pol.sampling = replace(pol.sampling, command_scale=1.0)
+    assert np.allclose(pol.predict(img, "turn_left", k=3, seed=5), plain)
