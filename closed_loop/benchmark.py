@@ -257,6 +257,14 @@ def plots(by_fault: dict, base: Path) -> list[str]:
     import matplotlib.pyplot as plt
 
     written = []
+
+    def save(fig, suffix: str) -> None:
+        fig.tight_layout()
+        path = str(base.with_name(base.stem + suffix))
+        fig.savefig(path, dpi=100)
+        plt.close(fig)
+        written.append(path)
+
     first = next(iter(by_fault))
     by_p = by_fault[first]
     planners = list(by_p)
@@ -281,11 +289,7 @@ def plots(by_fault: dict, base: Path) -> list[str]:
         ax.set_ylim(0, 105)
         ax.set_title(f"{name} (faults: {first})")
     axes[0].legend(fontsize=8)
-    fig.tight_layout()
-    p1 = str(base.with_name(base.stem + "_rates.png"))
-    fig.savefig(p1, dpi=100)
-    plt.close(fig)
-    written.append(p1)
+    save(fig, "_rates.png")
 
     fig, ax = plt.subplots(figsize=(8, 4))
     for i, p in enumerate(planners):
@@ -296,11 +300,7 @@ def plots(by_fault: dict, base: Path) -> list[str]:
     ax.set_xticklabels(cmds, rotation=30, ha="right", fontsize=8)
     ax.set_ylabel("planner latency p95 [ms]")
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    p2 = str(base.with_name(base.stem + "_latency.png"))
-    fig.savefig(p2, dpi=100)
-    plt.close(fig)
-    written.append(p2)
+    save(fig, "_latency.png")
 
     if len(by_fault) > 1:
         faults = list(by_fault)
@@ -317,11 +317,7 @@ def plots(by_fault: dict, base: Path) -> list[str]:
             ax.set_ylabel(f"{name} rate [%] (all commands)")
             ax.set_ylim(0, 105)
         axes[0].legend(fontsize=8)
-        fig.tight_layout()
-        p3 = str(base.with_name(base.stem + "_faults.png"))
-        fig.savefig(p3, dpi=100)
-        plt.close(fig)
-        written.append(p3)
+        save(fig, "_faults.png")
     return written
 
 

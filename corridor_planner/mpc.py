@@ -120,7 +120,6 @@ class MPCConfig:
     # fallback decide, as for any other iterate). 0: no budget. Cold starts are not budgeted.
     iter_budget_warm: int = 300
     budget_min_qp_iters: int = 25
-    max_qps_warm: int = 0  # at most this many QPs per warm solve (0: no limit)
     # CasADi
     ipopt_tol: float = 1e-7
     casadi_outer_cold: int = 3
@@ -1104,6 +1103,11 @@ class OsqpMPC:
         zb = self.qp.pack(Xbar, Ubar)
         return QPData(Px, q, Ax, l, u, zb, J * cs, self.qp), Px, Ax
 
+    def _set_max_iter(self, n: int) -> None:
+        if n != self._max_iter_set:
+            self._prob.update_settings(max_iter=n)
+            self._max_iter_set = n
+
     def solve_qp(self, x0, u_prev, Xbar, Ubar, sd: StageData, hard_stages: int, z_warm=None,
                  dual_shift: int = 0, relax: float = 1.0, max_iter: int | None = None):
         """One QP at the linearisation (Xbar, Ubar) -> (z (absolute), OSQP result).
@@ -1116,7 +1120,6 @@ class OsqpMPC:
         if self._prob is None:
             self._prob = self._osqp.OSQP()
             self._prob.setup(qd.P, qd.q, qd.A, qd.l, qd.u, **self.settings())
-            self._max_iter_set = self.cfg.max_iter
             self.setups += 1
         else:
             self._prob.update(Px=Px, Ax=Ax, q=qd.q, l=qd.l, u=qd.u)
@@ -1130,10 +1133,7 @@ class OsqpMPC:
                 y = np.zeros(self.qp.m)
             self._prob.warm_start(x=z_warm - qd.z_bar, y=y)
         cap = self.cfg.max_iter * (1 + self.cfg.max_iter_retries) if max_iter is None else int(max_iter)
-        first = min(self.cfg.max_iter, cap)
-        if first != self._max_iter_set:
-            self._prob.update_settings(max_iter=first)
-            self._max_iter_set = first
+        self._set_max_iter(min(self.cfg.max_iter, cap))
         res = self._prob.solve(raise_error=False)
         total = int(res.info.iter)
         for _ in range(self.cfg.max_iter_retries):  # hard QP: keep iterating from where it stopped
@@ -1142,9 +1142,7 @@ class OsqpMPC:
             more = min(self.cfg.max_iter, cap - total)
             if more < self.cfg.budget_min_qp_iters:
                 break
-            if more != self._max_iter_set:
-                self._prob.update_settings(max_iter=more)
-                self._max_iter_set = more
+            self._set_max_iter(more)
             res = self._prob.solve(raise_error=False)
             total += int(res.info.iter)
         res.info.iter = total
@@ -1320,15 +1318,13 @@ class _SQPState:
     relaxed: bool = False
     rate_relax: float = 1.0  # > 1: first stages' rate limits widened, no trust region
     budget: int = 0  # ADMM iterations this solve may use (0: unlimited)
-    max_qps: int = 0  # QPs this solve may run (0: unlimited)
     budget_spent: bool = False  # an iteration was skipped for the budget
 
     def may_iterate(self, min_iters: int) -> bool:
         """Whether one more QP fits the budget (the first QP always runs)."""
         if self.it == 0:
             return True
-        ok = (not self.budget or self.budget - self.total_iter >= min_iters) and \
-             (not self.max_qps or self.it < self.max_qps)
+        ok = not self.budget or self.budget - self.total_iter >= min_iters
         self.budget_spent |= not ok
         return ok
 
@@ -1482,8 +1478,7 @@ class MPC:
             n_it = max(1, int(iterations))
         st = _SQPState(cor=cor, x0=x0, vt=vt, u_prev=u_prev, hard=hard, stop=stop, cold=guess is None,
                        Xq=Xq, Uq=Uq, X=Xq, Xz=Xq,
-                       budget=0 if guess is None or self.backend != "osqp" else cfg.iter_budget_warm,
-                       max_qps=0 if guess is None or self.backend != "osqp" else cfg.max_qps_warm)
+                       budget=0 if guess is None or self.backend != "osqp" else cfg.iter_budget_warm)
         max_it = n_it + cfg.sqp_extra_iters
         depth = None
         while st.it < max_it and st.may_iterate(cfg.budget_min_qp_iters):

@@ -131,11 +131,7 @@ def fuse_batchnorm(module: nn.Module) -> nn.Module:
             elif child is not None:
                 fold(child)
 
-    for sub in m.modules():
-        if isinstance(sub, _ResBlock):  # c1, b1, c2, b2: registration order pairs each conv with its BN
-            sub.c1, sub.b1 = fuse_conv_bn_eval(sub.c1, sub.b1), nn.Identity()
-            sub.c2, sub.b2 = fuse_conv_bn_eval(sub.c2, sub.b2), nn.Identity()
-    fold(m)
+    fold(m)  # pairs follow registration order: _conv_bn's (conv, bn, relu), _ResBlock's c1, b1, c2, b2
     return m
 
 
