@@ -1,7 +1,7 @@
 """Expert driving logs with the paper's self-supervised corridor labels.
 
     python -m closed_loop.collect --out DIR --episodes N --seed S [--workers W] [--commands ...]
-                                  [--traffic X] [--randomize-appearance]
+                                  [--traffic X] [--randomize-appearance] [--lane-change-delay LO HI]
 
 Episode i (0-based) drives the i-th command of a repeating schedule (lane changes, whose episodes
 are short, three times per cycle; `CollectConfig.command_weights`) with seed `S + i`, in the
@@ -59,6 +59,10 @@ class CollectConfig:
     # visible corridor: log only every `stationary_stride`-th of those steps
     stationary_speed: float = 0.5
     stationary_stride: int = 10
+    # lane-change episodes keep their lane for a delay drawn uniformly from this range [s] (per
+    # episode, from its seed) before the expert may start the change: without it the change starts
+    # at the first step and almost no frame shows the whole change ahead of an ego still in its lane
+    lane_change_delay_s: tuple[float, float] = (0.0, 1.5)
     label: LabelConfig = field(default_factory=LabelConfig)
     camera: FrontCameraConfig = field(default_factory=FrontCameraConfig)
 
@@ -66,6 +70,17 @@ class CollectConfig:
         d = asdict(self)
         d["commands"] = list(self.commands)
         return d
+
+
+def lane_change_delay(cfg: CollectConfig, seed: int, command: str) -> float:
+    """The episode's lane-keeping delay before a lane change [s]: 0 for other commands; drawn from
+    the episode seed with its own generator (the env's generators are never touched)."""
+    if command not in ("change_lane_left", "change_lane_right"):
+        return 0.0
+    lo, hi = (float(v) for v in cfg.lane_change_delay_s)
+    if not 0.0 <= lo <= hi:
+        raise ValueError(f"lane_change_delay_s must be 0 <= lo <= hi, got {cfg.lane_change_delay_s}")
+    return float(np.random.default_rng([int(seed), 0x1C]).uniform(lo, hi))
 
 
 def command_schedule(cfg: CollectConfig) -> list[str]:
@@ -83,7 +98,7 @@ def episode_job(index: int, cfg: CollectConfig) -> tuple[int, str, int]:
 
 def run_episode(index: int, cfg: CollectConfig, out_dir: str) -> dict:
     """Drive, render and label one episode; write its file (or its drop record). Returns its summary."""
-    from closed_loop.expert import Expert
+    from closed_loop.expert import Expert, ExpertConfig
     from closed_loop.scenarios import EpisodeMonitor, make_env, scenario_for_command
 
     seed, command, cycle = episode_job(index, cfg)
@@ -93,7 +108,8 @@ def run_episode(index: int, cfg: CollectConfig, out_dir: str) -> dict:
     cam_cfg = replace(cfg.camera, appearance=replace(cfg.camera.appearance, randomize=cfg.randomize_appearance))
     cam = FrontCamera(cam_cfg)
     cam.reset(u.road, seed)
-    expert = Expert(env, command, sc)
+    delay = lane_change_delay(cfg, seed, command)
+    expert = Expert(env, command, sc, ExpertConfig(lane_change_delay_s=delay))
     mon = EpisodeMonitor.start(env, sc, command)
     stride = int(cfg.frame_stride.get(command, 1))
     dt = sc.dt
@@ -128,7 +144,7 @@ def run_episode(index: int, cfg: CollectConfig, out_dir: str) -> dict:
     summary = {"index": index, "seed": seed, "command": command, "scenario": sc.name,
                "scenario_class": sc.scenario_class, "steps": step, "success": bool(status.success),
                "timeout": bool(status.timeout), "crashed": crashed_logged, "crashed_after_log": crashed_after,
-               "seconds": time.perf_counter() - t0}
+               "lane_change_delay_s": delay, "seconds": time.perf_counter() - t0}
     name = f"ep_{index:06d}"
     if crashed_logged:
         summary["dropped"] = "expert_collision"
@@ -310,11 +326,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--commands", nargs="*", default=None, help=f"subset of {', '.join(COMMANDS)} (default all)")
     ap.add_argument("--traffic", type=float, default=1.0, help="scale of the other vehicles' density")
     ap.add_argument("--randomize-appearance", action="store_true", help="appearance randomisation (training data)")
+    ap.add_argument("--lane-change-delay", type=float, nargs=2, metavar=("LO", "HI"),
+                    default=CollectConfig.lane_change_delay_s,
+                    help="lane-change episodes keep their lane for U(LO, HI) s first (default %(default)s)")
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
     try:
         cfg = CollectConfig(seed=args.seed, commands=parse_commands(args.commands), traffic=args.traffic,
-                            randomize_appearance=args.randomize_appearance)
+                            randomize_appearance=args.randomize_appearance,
+                            lane_change_delay_s=tuple(args.lane_change_delay))
         m = collect(args.out, args.episodes, cfg, workers=args.workers, progress=not args.quiet)
     except ValueError as e:
         print(f"collect: error: {e}", file=sys.stderr)

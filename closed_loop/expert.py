@@ -75,6 +75,9 @@ class ExpertConfig:
     lane_change_min_gap: float = 3.0  # bumper to bumper, at standstill [m]
     lane_change_time_gap: float = 0.6  # bumper gap per m/s of the rear vehicle of a pair [s]
     gap_seek_speed_offset: float = 2.0  # while blocked, drive this much slower than the blocker [m/s]
+    # keep the lane at least this long before the change may start [s]: data collection draws it per
+    # episode so that frames whose label shows the whole change ahead (ego still in its lane) exist
+    lane_change_delay_s: float = 0.0
     # Intersection
     conflict_distance: float = 3.6  # centreline distance that makes two paths conflict [m]
     zone_margin: float = 1.0  # extra length of a conflict zone on both sides [m]
@@ -308,6 +311,7 @@ class Expert:
             self.stop_lane = tuple(ego.lane_index)  # the approach lane; its end is the stop line
         self.target_lane_id: int | None = None
         self.lane_change_started = False
+        self.steps_taken = 0
         if self.command in ("change_lane_left", "change_lane_right"):
             a, b, k = ego.lane_index
             self.target_lane_id = int(k) + LANE_CHANGE_OFFSET[self.command]
@@ -578,7 +582,9 @@ class Expert:
         # Lane change: switch the target lane once it is safe; meanwhile seek a gap (drop behind
         # a blocking leader of the target lane, let a faster blocking follower pass).
         speed_bias = math.inf
-        if self.target_lane_id is not None and not self.lane_change_started:
+        delay_over = self.steps_taken * self.scenario.dt >= c.lane_change_delay_s - 1e-9
+        self.steps_taken += 1
+        if self.target_lane_id is not None and not self.lane_change_started and delay_over:
             a, b, _ = g.target_lane_index
             target = (a, b, self.target_lane_id)
             side, blocker = ("front", None)

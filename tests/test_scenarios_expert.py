@@ -138,3 +138,24 @@ def test_intersection_episode_completes_without_collision(command):
     assert not status.crashed and status.success, (status, mon.steps)
     assert command_completed(env, command, mon)
     assert env.unwrapped.vehicle.lane_index[1] == INTERSECTION_DESTINATIONS[command]
+
+
+def test_lane_change_delay_keeps_the_lane_first_then_changes():
+    """ExpertConfig.lane_change_delay_s: the ego keeps its lane (no lateral motion, no yaw) for the
+    delay, then completes the same lane change; collect draws the delay per episode from its seed."""
+    from closed_loop.collect import CollectConfig, lane_change_delay
+    from closed_loop.expert import ExpertConfig
+
+    base = rollout("highway", "change_lane_left", 4)
+    late = rollout("highway", "change_lane_left", 4, config=ExpertConfig(lane_change_delay_s=1.0))
+    start = _world_pose(late.states[0])
+    ego = world_to_ego(np.array([_world_pose(s)[:2] for s in late.states]), start)
+    n = 10  # 1.0 s at the 10 Hz policy rate
+    assert np.abs(ego[:n + 1, 1]).max() < 0.05  # still in its lane (m)
+    assert late.success and not late.crashed and ego[-1, 1] > 3.0
+    assert late.steps >= base.steps + n - 1
+    cfg = CollectConfig()
+    d = [lane_change_delay(cfg, s, "change_lane_right") for s in range(200)]
+    assert d == [lane_change_delay(cfg, s, "change_lane_right") for s in range(200)]  # deterministic
+    assert min(d) >= cfg.lane_change_delay_s[0] and max(d) <= cfg.lane_change_delay_s[1]
+    assert np.std(d) > 0.3 and lane_change_delay(cfg, 3, "turn_left") == 0.0
