@@ -22,6 +22,7 @@ from dataclasses import asdict, dataclass, field
 import math
 
 import numpy as np
+from scipy.ndimage import maximum_filter1d, minimum_filter1d
 import shapely
 from shapely.geometry import Polygon
 
@@ -124,8 +125,8 @@ class Corridor:
             n = int(np.searchsorted(self.s, self.usable_length + 1e-9, side="right"))
             n = max(1, min(n, len(self.s)))
             lo_u, hi_u = self.lo[:n], self.hi[:n]
-            lo = np.lib.stride_tricks.sliding_window_view(np.pad(lo_u, k, mode="edge"), 2 * k + 1).max(1)
-            hi = np.lib.stride_tricks.sliding_window_view(np.pad(hi_u, k, mode="edge"), 2 * k + 1).min(1)
+            lo = maximum_filter1d(lo_u, 2 * k + 1, mode="nearest")  # = edge padding, sliding max
+            hi = minimum_filter1d(hi_u, 2 * k + 1, mode="nearest")
             lo = np.concatenate([lo, self.lo[n:]])
             hi = np.concatenate([hi, self.hi[n:]])
             cache[k] = (lo, hi)
@@ -220,7 +221,7 @@ class Corridor:
         return M[i] + (sc - self.s[i])[:, None] * D[i]
 
     def project_local(self, points: np.ndarray, s0: np.ndarray, iters: int = 24,
-                      k: int = 1) -> tuple[np.ndarray, np.ndarray]:
+                      k: int = 4) -> tuple[np.ndarray, np.ndarray]:
         """Like `project`, from an estimate s0 (N,) of each point's arc length: the foot point is
         searched on the 2k+1 segments around s0, and again around the new foot while it lies on the
         first or last of them (at most `iters` passes), so it follows the centre line from the

@@ -32,6 +32,7 @@ A failed or infeasible solve returns a braking trajectory with its status; solve
 """
 from __future__ import annotations
 
+import bisect
 import math
 import time
 from dataclasses import asdict, dataclass, field
@@ -151,26 +152,33 @@ def bicycle_step(x: np.ndarray, u: np.ndarray, dt: float, L: float = EGO_LENGTH)
     return x + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
 
 
+def _rk4_step(px: float, py: float, psi: float, v: float, a: float, d: float, dt: float,
+              L: float) -> tuple[float, float, float, float]:
+    """bicycle_step in scalar maths (x, y m; psi rad; v m/s; a m/s^2; delta rad): the rollouts
+    run every solve, and numpy's per-call overhead dominates on 4-vectors."""
+    beta = math.atan(0.5 * math.tan(d))
+    sb = math.sin(beta) * 2.0 / L
+    h2 = 0.5 * dt
+    # k1..k4 (x, y, psi, v); the position terms depend on psi and v only
+    v1, p1 = v, psi
+    v2, p2 = v + h2 * a, psi + h2 * v1 * sb
+    v3, p3 = v + h2 * a, psi + h2 * v2 * sb
+    v4, p4 = v + dt * a, psi + dt * v3 * sb
+    cos, sin, h6 = math.cos, math.sin, dt / 6.0
+    px += h6 * (v1 * cos(p1 + beta) + 2 * v2 * cos(p2 + beta) + 2 * v3 * cos(p3 + beta) + v4 * cos(p4 + beta))
+    py += h6 * (v1 * sin(p1 + beta) + 2 * v2 * sin(p2 + beta) + 2 * v3 * sin(p3 + beta) + v4 * sin(p4 + beta))
+    psi += h6 * sb * (v1 + 2 * v2 + 2 * v3 + v4)
+    return px, py, psi, v + dt * a
+
+
 def rollout(x0: np.ndarray, controls: np.ndarray, dt: float, L: float = EGO_LENGTH) -> np.ndarray:
     """x0 (4,), controls (T, 2) -> states (T+1, 4) with the RK4 discretisation (scalar maths:
     this runs every solve)."""
     out = [tuple(float(v) for v in x0)]
-    px, py, psi, v = out[0]
-    h2, h6, k_ = 0.5 * dt, dt / 6.0, 2.0 / L
-    cos, sin, atan, tan = math.cos, math.sin, math.atan, math.tan
+    x = out[0]
     for a, d in np.asarray(controls, dtype=np.float64).tolist():
-        beta = atan(0.5 * tan(d))
-        sb = sin(beta) * k_
-        # k1..k4 (x, y, psi, v); the position terms depend on psi and v only
-        v1, p1 = v, psi
-        v2, p2 = v + h2 * a, psi + h2 * v1 * sb
-        v3, p3 = v + h2 * a, psi + h2 * v2 * sb
-        v4, p4 = v + dt * a, psi + dt * v3 * sb
-        px += h6 * (v1 * cos(p1 + beta) + 2 * v2 * cos(p2 + beta) + 2 * v3 * cos(p3 + beta) + v4 * cos(p4 + beta))
-        py += h6 * (v1 * sin(p1 + beta) + 2 * v2 * sin(p2 + beta) + 2 * v3 * sin(p3 + beta) + v4 * sin(p4 + beta))
-        psi += h6 * sb * (v1 + 2 * v2 + 2 * v3 + v4)
-        v += dt * a
-        out.append((px, py, psi, v))
+        x = _rk4_step(*x, a, d, dt, L)
+        out.append(x)
     return np.array(out)
 
 
@@ -336,26 +344,34 @@ def footprint_violation(states: np.ndarray, polygon, length: float = EGO_LENGTH,
                         width: float = EGO_WIDTH) -> np.ndarray:
     """Depth (m) by which each state's true footprint rectangle leaves `polygon` (0 when covered).
 
-    The depth is the largest distance to the polygon of a vertex of the part of the rectangle
-    outside it (corners outside, or the rectangle cutting through a notch of the polygon).
+    states: (K, >=3) x, y, yaw in the polygon's frame (m, rad); polygon: shapely geometry or (M, 2).
+    The depth is the larger of (a) the largest distance of a rectangle corner to the polygon (a
+    corner outside) and (b) the largest penetration of a polygon vertex (any ring) into the
+    rectangle, i.e. its distance to the rectangle's boundary (the polygon's boundary cutting into
+    the footprint between the corners: a notch, a thin obstacle). Both are 0 exactly when the
+    rectangle is covered. Vectorised: one point-in-polygon query for the corners, distances only
+    for those outside, the vertex test in the rectangles' own frames.
     """
     poly = polygon if isinstance(polygon, shapely.Geometry) else shapely.Polygon(np.asarray(polygon))
-    corners = footprint_corners(states, length, width)
-    rects = shapely.polygons(corners)
+    X = np.asarray(states, dtype=np.float64).reshape(-1, np.shape(states)[-1])
+    K = len(X)
+    depth = np.zeros(K)
+    if K == 0:
+        return depth
+    if poly.is_empty:
+        return np.full(K, np.inf)
+    corners = footprint_corners(X, length, width).reshape(-1, 2)
     shapely.prepare(poly)
-    covered = shapely.covers(poly, rects)
-    depth = np.zeros(len(states))
-    unc = np.nonzero(~covered)[0]
-    if len(unc):
-        diff = shapely.difference(rects[unc], poly)
-        keep = shapely.area(diff) >= 1e-9
-        if keep.any():
-            pts, idx = shapely.get_coordinates(diff[keep], return_index=True)
-            d = shapely.distance(shapely.points(pts), poly)
-            out = np.zeros(int(keep.sum()))
-            np.maximum.at(out, idx, d)
-            depth[unc[keep]] = out
-    return depth
+    out = ~shapely.intersects_xy(poly, corners[:, 0], corners[:, 1])
+    if out.any():
+        d = np.zeros(len(corners))
+        d[out] = shapely.distance(shapely.points(corners[out]), poly)
+        depth = d.reshape(K, 4).max(1)
+    V = shapely.get_coordinates(poly)  # every ring's vertices
+    c, s_ = np.cos(X[:, 2])[:, None], np.sin(X[:, 2])[:, None]
+    dx, dy = V[None, :, 0] - X[:, 0, None], V[None, :, 1] - X[:, 1, None]
+    pen = np.minimum(0.5 * length - np.abs(c * dx + s_ * dy), 0.5 * width - np.abs(-s_ * dx + c * dy))
+    return np.maximum(depth, np.maximum(pen.max(1), 0.0))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -977,7 +993,8 @@ def brake_along_path(x0: np.ndarray, u_prev: np.ndarray, X: np.ndarray, U: np.nd
     kinematic bicycle the path depends on the steering per distance only, so the car follows the
     planned path and stops on it after its braking distance. Returns (states, controls)."""
     T, dt = cfg.horizon, cfg.dt
-    d_plan = np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(X[:, 0]), np.diff(X[:, 1])))])
+    d_plan = np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(X[:, 0]), np.diff(X[:, 1])))]).tolist()
+    U_delta = np.asarray(U, dtype=np.float64)[:, 1].tolist()
     Xb = np.empty((T + 1, NX))
     Xb[0] = x0
     Xb[0, 3] = max(0.0, Xb[0, 3])
@@ -993,12 +1010,13 @@ def brake_along_path(x0: np.ndarray, u_prev: np.ndarray, X: np.ndarray, U: np.nd
         # the planned steering at this stage's mid distance (stage j of the plan covers
         # d_plan[j]..d_plan[j+1])
         d_mid = dist + 0.5 * max(0.0, v * dt + 0.5 * ak * dt * dt)
-        j = int(np.clip(np.searchsorted(d_plan, d_mid, side="right") - 1, 0, T - 1))
-        dk = float(np.clip(U[j, 1], d_prev - rate, d_prev + rate))
+        j = min(max(bisect.bisect_right(d_plan, d_mid) - 1, 0), T - 1)
+        dk = min(max(U_delta[j], d_prev - rate), d_prev + rate)
         Ub[k] = (ak, dk)
-        Xb[k + 1] = bicycle_step(Xb[k], Ub[k], dt, cfg.wheelbase_m)
-        Xb[k + 1, 3] = max(0.0, Xb[k + 1, 3])
-        dist += float(np.hypot(*(Xb[k + 1, :2] - Xb[k, :2])))
+        x1 = _rk4_step(*Xb[k].tolist(), ak, dk, dt, cfg.wheelbase_m)
+        Xb[k + 1] = x1
+        Xb[k + 1, 3] = max(0.0, x1[3])
+        dist += math.hypot(x1[0] - Xb[k, 0], x1[1] - Xb[k, 1])
         d_prev = dk
     return Xb, Ub
 

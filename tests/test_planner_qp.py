@@ -261,3 +261,25 @@ def test_warm_solves_keep_to_the_iteration_budget(budget):
         spent.append(r.info.get("budget_spent", False))
     if budget == 60:
         assert any(spent)  # this turn needs more than 60 iterations somewhere: the budget acted
+
+
+def test_footprint_violation_known_shapes():
+    """Depths (m) on a 20 m x 6 m corridor with a triangular notch (apex 3 m deep, at x = 10) cut
+    into its left edge: a corner outside counts its distance, the notch counts how far its apex
+    reaches into the 5 m x 2 m rectangle even with all four corners inside."""
+    import shapely
+
+    from corridor_planner.mpc import footprint_violation
+    poly = shapely.Polygon([(0, -3), (20, -3), (20, 3), (11, 3), (10, 0), (9, 3), (0, 3)])
+    states = np.array([
+        [10.0, 0.0, 0.0],  # apex at the centre: 1.0 m from the long sides (corners all inside)
+        [10.0, -0.6, 0.0],  # apex 0.4 m inside the left side
+        [10.0, -1.0, 0.0],  # apex on the left side: covered
+        [3.0, 0.0, 0.0],  # clear of the notch: covered
+        [19.0, 0.0, 0.0],  # front corners 1.5 m past the far end
+        [3.0, 2.5, 0.0],  # left corners 0.5 m past the left edge
+        [3.0, 1.0, np.pi / 2],  # across the corridor: its front 0.5 m past the left edge
+    ])
+    d = footprint_violation(states, poly)
+    assert d == pytest.approx([1.0, 0.4, 0.0, 0.0, 1.5, 0.5, 0.5], abs=1e-9)
+    assert footprint_violation(states[:0], poly).shape == (0,)
