@@ -26,9 +26,11 @@ from tqdm import tqdm
 
 from perception.checkpoint import (load_tensors, optimizer_from_tensors, optimizer_to_tensors, save_checkpoint,
                                    save_tensors)
+from perception.camera import CameraRig
 from perception.commands import COMMANDS
 from perception.data import CorridorDataset, atomic_write_json, manifest_hash
 from perception.diffusion import DDPMScheduler, SchedulerConfig
+from perception.manoeuvre import classify_contour
 from perception.model import NULL_COMMAND, ContourDiff, ModelConfig
 
 METHODS = ("contourdiff", "segmentation", "mask_diffusion")
@@ -52,6 +54,11 @@ class TrainConfig:
     seed: int = 0
     threads: int = 2
     photometric_jitter: float = 0.1
+    # the command token of a lane-change episode's frame: "episode" (the episode's command) or
+    # "label" (the lane change only where the frame's label corridor is compatible with it, by the
+    # one manoeuvre classifier; follow_lane where the label shows no lane change: the ego waiting
+    # for a gap, or the change still beyond the label's reach)
+    lane_change_tokens: str = "episode"
     model: ModelConfig = field(default_factory=ModelConfig)
     # x0 prediction: measured better than the paper's epsilon for few-step DDIM (README)
     scheduler: SchedulerConfig = field(default_factory=lambda: SchedulerConfig(prediction_type="sample"))
@@ -67,6 +74,18 @@ def _as_dirs(data_dirs) -> list[str]:
     return [str(d) for d in dirs]
 
 
+def training_command(command: int, contour: np.ndarray, rig: CameraRig) -> int:
+    """TrainConfig.lane_change_tokens == "label": a lane-change episode's frame keeps its lane
+    change where its label contour ((N, 2) normalized, rig image) is compatible with it
+    (perception.manoeuvre, road family: the change ahead, or under way), else trains follow_lane.
+    Other commands are returned unchanged."""
+    name = COMMANDS[int(command)]
+    if name not in ("change_lane_left", "change_lane_right"):
+        return int(command)
+    m = classify_contour(contour, rig, "road")
+    return int(command) if name in m.compatible else COMMANDS.index("follow_lane")
+
+
 def load_split(data_dirs, cfg: TrainConfig):
     """-> (train arrays, val arrays, dataset meta) over one or several dataset folders (concatenated;
     each folder is split by episode on its own). Arrays: images (F,H,W,3) uint8 tensor, contours
@@ -74,7 +93,9 @@ def load_split(data_dirs, cfg: TrainConfig):
     keys = ("image", "contour", "command") + (("mask",) if cfg.method != "contourdiff" else ())
     out = {"train": {k: [] for k in keys},
            "val": {k: [] for k in ("image", "contour", "command", "mask", "road_mask", "obstacle_mask", "scenario")}}
-    split = {"episodes": 0, "val_episodes": {}}
+    if cfg.lane_change_tokens not in ("episode", "label"):
+        raise ValueError(f"lane_change_tokens must be 'episode' or 'label', got {cfg.lane_change_tokens!r}")
+    split = {"episodes": 0, "val_episodes": {}, "relabelled": 0}
     for data_dir in _as_dirs(data_dirs):
         ds = CorridorDataset(data_dir, only_valid=True, cache_episodes=1)
         n_ep = len(ds.files)
@@ -83,9 +104,14 @@ def load_split(data_dirs, cfg: TrainConfig):
             val_eps = {n_ep - 1}
         if n_ep < 2:
             val_eps = set()
+        rig = CameraRig.from_dict(ds.meta[0]["rig"]) if ds.meta else None
         for i in tqdm(range(len(ds)), desc=f"load {data_dir}", unit="fr", file=sys.stderr, mininterval=2):
             d = ds[i]
             part = "val" if d["episode"] in val_eps else "train"
+            if part == "train" and cfg.lane_change_tokens == "label":
+                c = training_command(d["command"], d["contour"], rig)
+                split["relabelled"] += c != d["command"]
+                d = {**d, "command": c}
             for k in out[part]:
                 out[part][k].append(d[k])
         split["episodes"] += n_ep
@@ -258,11 +284,12 @@ def train(data_dir, run_dir: str, cfg: TrainConfig, progress: bool = True, stop_
     step, elapsed = 0, 0.0
     if state_json.exists():
         meta = json.loads(state_json.read_text())
-        free = ("iters", "threads")  # may change on resume (as may the data)
+        # may change on resume (as may the data): a fine-tune may relabel the lane-change tokens
+        free = ("iters", "threads", "lane_change_tokens")
         same = {k: v for k, v in meta["config"].items() if k not in free}
         if same != {k: v for k, v in json.loads(json.dumps(cfg.to_dict())).items() if k not in free}:
-            raise ValueError(f"{run} holds a run with another configuration (only --iters, --threads and "
-                             f"the data may change on resume); use another --out")
+            raise ValueError(f"{run} holds a run with another configuration (only --iters, --threads, "
+                             f"--lane-change-tokens and the data may change on resume); use another --out")
         t = load_tensors(run / "state.safetensors")
         model.load_state_dict({k[6:]: v for k, v in t.items() if k.startswith("model.")})
         ema.shadow = {k[4:]: v for k, v in t.items() if k.startswith("ema.")}
@@ -357,10 +384,14 @@ def main(argv: list[str] | None = None) -> int:
                     help="torch threads (2 on this machine; 1 each for two runs side by side)")
     ap.add_argument("--prediction-type", choices=("epsilon", "sample"), default="sample",
                     help="what the denoiser predicts: the noise (the paper) or x0")
+    ap.add_argument("--lane-change-tokens", choices=("episode", "label"), default=TrainConfig.lane_change_tokens,
+                    help="command token of lane-change episodes' frames: the episode's, or the lane change "
+                         "only where the label shows it (else follow_lane)")
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
     cfg = TrainConfig(method=args.method, iters=args.iters, batch=args.batch, lr=args.lr, seed=args.seed,
                       val_interval=args.val_interval, threads=args.threads,
+                      lane_change_tokens=args.lane_change_tokens,
                       scheduler=SchedulerConfig(prediction_type=args.prediction_type))
     try:
         ck = train(args.data, args.out, cfg, progress=not args.quiet)

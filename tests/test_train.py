@@ -1,5 +1,6 @@
 import json
 
+import numpy as np
 import pytest
 import torch
 
@@ -59,3 +60,32 @@ def test_several_dataset_folders_are_concatenated(tiny_dataset, tmp_path):
     ck = train([str(tiny_dataset), str(tiny_dataset)], str(tmp_path / "m"), _cfg(iters=1), progress=False)
     _, cfg, _ = load_checkpoint(ck)
     assert cfg["data"]["dirs"] == [str(tiny_dataset)] * 2 and cfg["data"]["frames_train"] == len(two["image"])
+
+
+def test_lane_change_tokens_from_the_label():
+    """lane_change_tokens="label": a lane-change frame keeps its token only where its label shows
+    that lane change (the one classifier); a straight label trains follow_lane; others unchanged."""
+    from test_manoeuvre import path
+
+    from perception.camera import default_rig
+    from perception.commands import command_id
+    from perception.labels import make_label
+    from perception.train import training_command
+
+    rig = default_rig()
+
+    def contour(kind):
+        P = path(kind, 60.0, 0.05)
+        s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(P[:, :2], axis=0), axis=1))])
+        q = 12.0 * 0.1 * np.arange(1, 41)
+        fut = np.stack([np.interp(q, s, P[:, i]) for i in range(3)], 1)
+        return make_label(rig, fut, np.zeros((0, 4, 2)), np.zeros((rig.height, rig.width), bool), 0.1).contour
+
+    left, right, straight = contour("change_lane_left"), contour("change_lane_right"), contour("straight")
+    cl, cr, fl = command_id("change_lane_left"), command_id("change_lane_right"), command_id("follow_lane")
+    assert training_command(cl, left, rig) == cl and training_command(cr, right, rig) == cr
+    assert training_command(cl, straight, rig) == fl and training_command(cr, left, rig) == fl
+    assert training_command(command_id("turn_left"), straight, rig) == command_id("turn_left")
+    with pytest.raises(ValueError, match="lane_change_tokens"):
+        from perception.train import load_split
+        load_split("nowhere", TrainConfig(lane_change_tokens="sometimes"))
