@@ -26,7 +26,8 @@ depth by which the expert's own logged future footprint leaves the same polygon
 (`expert_depth_m`: the corridor is narrower than the path the label was made of where > 0), and
 `footprint_violations_where_expert_fits` counts the violations in corridors that hold the expert.
 Solve times: wall clock (perf_counter) and CPU time (thread_time) of MPC.solve (geometry,
-linearisation, OSQP matrix updates, solve, rollout, footprint verification), warm-started solves.
+linearisation, OSQP matrix updates, solve, rollout, footprint verification), warm-started solves;
+`osqp_solver_*`: the part of each solve inside OSQP itself (updates, warm start, ADMM).
 plan_* timings: CorridorPlanner.plan_from_contours with K candidates (the label contour and K-1
 jittered copies, like a sampler's spread); with --model also CorridorPlanner.plan(image) with the
 shipped ContourDiff checkpoint (skipped when it does not exist).
@@ -107,7 +108,7 @@ def logged_control(ep, t: int) -> np.ndarray:
 
 def run_mpc(eps, backend: str, mode: str, max_solves: int, cfg: MPCConfig):
     """Receding-horizon solves over the episodes; returns timing and footprint statistics."""
-    times, cpu, iters, statuses = [], [], [], {}
+    times, cpu, iters, statuses, osqp_ms = [], [], [], {}, []
     lateral, any_depth, overrun_flags = [], [], []
     n_unusable = n_capped = n_braked = 0
     n = 0
@@ -152,6 +153,8 @@ def run_mpc(eps, backend: str, mode: str, max_solves: int, cfg: MPCConfig):
             if guess is not None:  # warm-started solves only
                 times.append(dt)
                 cpu.append(dc)
+                if res.info.get("osqp_ms") is not None:
+                    osqp_ms.append(res.info["osqp_ms"])
                 iters.append(res.iterations)
                 n += 1
             prev, t_prev = res, t
@@ -183,6 +186,7 @@ def run_mpc(eps, backend: str, mode: str, max_solves: int, cfg: MPCConfig):
     return {
         "solves": int(n), "median_ms": pct(times, 50), "p95_ms": pct(times, 95), "p99_ms": pct(times, 99),
         "max_ms": float(np.max(times)) if times else float("nan"),
+        "solver_median_ms": pct(osqp_ms, 50), "solver_p95_ms": pct(osqp_ms, 95), "solver_p99_ms": pct(osqp_ms, 99),
         "cpu_median_ms": pct(cpu, 50), "cpu_p95_ms": pct(cpu, 95), "cpu_p99_ms": pct(cpu, 99),
         "cpu_max_ms": float(np.max(cpu)) if cpu else float("nan"),
         "iterations_median": pct(iters, 50), "iterations_p95": pct(iters, 95), "iterations_max": int(max(iters or [0])),
@@ -323,6 +327,10 @@ def main(argv=None):
         "osqp_p99_ms": osqp_closed["p99_ms"], "osqp_max_ms": osqp_closed["max_ms"],
         "osqp_cpu_median_ms": osqp_closed["cpu_median_ms"], "osqp_cpu_p95_ms": osqp_closed["cpu_p95_ms"],
         "osqp_cpu_p99_ms": osqp_closed["cpu_p99_ms"],
+        # the part of each MPC.solve spent inside OSQP (matrix updates, warm start, ADMM), summed
+        # over its QPs; the rest is the SQP's Python work (stage geometry, linearisation, rollout,
+        # footprint verification, braking fallback)
+        "osqp_solver_median_ms": osqp_closed["solver_median_ms"], "osqp_solver_p99_ms": osqp_closed["solver_p99_ms"],
         "osqp_solves": osqp_closed["solves"], "osqp_iterations_median": osqp_closed["iterations_median"],
         "casadi_median_ms": cas.get("median_ms"), "casadi_p95_ms": cas.get("p95_ms"),
         "casadi_p99_ms": cas.get("p99_ms"), "casadi_solves": cas.get("solves"),

@@ -1095,6 +1095,7 @@ class OsqpMPC:
         self.setups = 0
         self._max_iter_set = cfg.max_iter
         self._y: np.ndarray | None = None
+        self.osqp_ms = 0.0  # wall time inside OSQP (setup/update, warm start, solve), summed since creation
 
     def reset_warm_start(self):
         """Forget the primal/dual iterate (after a failed solve)."""
@@ -1135,6 +1136,7 @@ class OsqpMPC:
         the ADMM iterations this QP may use in all (its retries included; default: the config's)."""
         qd, Px, Ax = self.build(x0, u_prev, Xbar, Ubar, sd, hard_stages, relax)
         self.last_qp = qd
+        t_osqp = time.perf_counter()
         if self._prob is None:
             self._prob = self._osqp.OSQP()
             self._prob.setup(qd.P, qd.q, qd.A, qd.l, qd.u, **self.settings())
@@ -1163,6 +1165,7 @@ class OsqpMPC:
             self._set_max_iter(more)
             res = self._prob.solve(raise_error=False)
             total += int(res.info.iter)
+        self.osqp_ms += (time.perf_counter() - t_osqp) * 1e3
         res.info.iter = total
         if res.y is not None and np.all(np.isfinite(res.y)):
             self._y = np.array(res.y)
@@ -1429,6 +1432,13 @@ class MPC:
         `shifted_guess`); None: cold start along the centre line. iterations: SQP iterations
         (OSQP) or outer iterations (CasADi); default cold/warm counts from the config.
         """
+        osqp_ms0 = getattr(self.impl, "osqp_ms", None)
+        res = self._solve_safe(corridor, speed, target_speed, u_prev, guess, iterations, hard_stages)
+        # wall time inside OSQP itself (matrix updates, warm start, ADMM) for this solve; None for CasADi
+        res.info["osqp_ms"] = None if osqp_ms0 is None else float(self.impl.osqp_ms - osqp_ms0)
+        return res
+
+    def _solve_safe(self, corridor, speed, target_speed, u_prev, guess, iterations, hard_stages) -> MPCResult:
         t0 = time.perf_counter()
         cfg = self.cfg
         if guess is None:
