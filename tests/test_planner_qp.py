@@ -283,3 +283,13 @@ def test_footprint_violation_known_shapes():
     d = footprint_violation(states, poly)
     assert d == pytest.approx([1.0, 0.4, 0.0, 0.0, 1.5, 0.5, 0.5], abs=1e-9)
     assert footprint_violation(states[:0], poly).shape == (0,)
+
+
+def test_osqp_time_is_reported_per_solve(turn_corridor):
+    """info["osqp_ms"]: the wall time inside OSQP for this solve, part of solve_ms; None for CasADi."""
+    mpc = MPC()
+    r1 = mpc.solve(turn_corridor, 8.0, 8.0)
+    r2 = mpc.solve(turn_corridor, 8.0, 8.0, guess=mpc.shifted_guess(None, 0.1))
+    for r in (r1, r2):
+        assert 0.0 < r.info["osqp_ms"] < r.solve_ms
+    assert MPC(backend="casadi").solve(turn_corridor, 8.0, 8.0).info["osqp_ms"] is None
