@@ -121,6 +121,7 @@ class MPCConfig:
     # fallback decide, as for any other iterate). 0: no budget. Cold starts are not budgeted.
     iter_budget_warm: int = 300
     budget_min_qp_iters: int = 25
+    budget_safety_iters: int = 100  # the one re-solve beyond the budget when the footprint leaves early
     # CasADi
     ipopt_tol: float = 1e-7
     casadi_outer_cold: int = 3
@@ -1340,6 +1341,7 @@ class _SQPState:
     rate_relax: float = 1.0  # > 1: first stages' rate limits widened, no trust region
     budget: int = 0  # ADMM iterations this solve may use (0: unlimited)
     budget_spent: bool = False  # an iteration was skipped for the budget
+    budget_overrun: bool = False  # the budget was extended for an early footprint violation
 
     def may_iterate(self, min_iters: int) -> bool:
         """Whether one more QP fits the budget (the first QP always runs)."""
@@ -1535,8 +1537,15 @@ class MPC:
         n_verify, verify_stop = 0, None
         tol = cfg.violation_tol_m
         relaxed_rates = False
-        while depth.max() > tol and not stop.overrun and n_verify < cfg.verify_iters and \
-                st.may_iterate(cfg.budget_min_qp_iters):
+        while depth.max() > tol and not stop.overrun and n_verify < cfg.verify_iters:
+            if not st.may_iterate(cfg.budget_min_qp_iters):
+                # out of budget: only a footprint leaving within the first stages (no time left to
+                # brake) buys one re-solve beyond it, of budget_safety_iters iterations
+                k_first = int(np.argmax(depth > tol))
+                if relaxed_rates or cfg.budget_safety_iters <= 0 or k_first > max(1, cfg.hard_stages):
+                    break
+                st.budget = st.total_iter + cfg.budget_safety_iters
+                st.budget_overrun = True
             bad = depth > tol
             k0 = int(np.argmax(bad))
             planned = float(np.max(st.sc[bad[1:]])) if st.sc is not None else 0.0
@@ -1555,9 +1564,17 @@ class MPC:
             depth = footprint_violation(st.X, cor.polygon, cfg.length_m, cfg.width_m)
             if depth.max() > d_old.max():  # keep the better one
                 st.X, st.Uq, depth = X_old, U_old, d_old
+        brake_path = None
         if depth.max() > tol and not stop.overrun and cfg.verify_brake:
+            brake_path = "plan"
             Xb, Ub = brake_along_path(x0, u_prev, st.X, st.Uq, cfg)
             db = footprint_violation(Xb, cor.polygon, cfg.length_m, cfg.width_m)
+            if db.max() > tol:  # still outside: braking along the corridor's centre line may stay in
+                Xg, Ug = initial_guess(x0, cor, cfg, float(x0[3]))
+                Xc, Uc = brake_along_path(x0, u_prev, Xg, rate_feasible(Ug, u_prev, cfg), cfg)
+                dc = footprint_violation(Xc, cor.polygon, cfg.length_m, cfg.width_m)
+                if dc.max() < db.max():
+                    Xb, Ub, db, brake_path = Xc, Uc, dc, "centre_line"
             if db.max() < depth.max():
                 s_c, _ = cor.project(Xb[-1:, :2])
                 verify_stop = float(s_c[0]) + cfg.length_m / 2
@@ -1576,8 +1593,9 @@ class MPC:
                                "qp_rollout_gap_m": self._qp_gap, "stop_line_m": st.stop.s_front,
                                "overrun": stop.overrun, "corridor_stop_m": stop.s_nominal,
                                "verify_iterations": n_verify, "verify_stop_m": verify_stop,
-                               "budget_spent": st.budget_spent,
-                               "braked_along_path": verify_stop is not None, "rates_relaxed": relaxed_rates,
+                               "budget_spent": st.budget_spent, "budget_overrun": st.budget_overrun,
+                               "braked_along_path": verify_stop is not None,
+                               "brake_path": brake_path if verify_stop is not None else None, "rates_relaxed": relaxed_rates,
                                "corridor_slack": None if sc is None else np.asarray(sc).copy(),
                                "speed_slack": None if sv is None else np.asarray(sv).copy()})
 
