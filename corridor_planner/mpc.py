@@ -100,6 +100,7 @@ class MPCConfig:
     verify_margin_m: float = 0.02  # tightening beyond the measured depth
     verify_slack_m: float = 0.03  # ... only where the QP planned at most this much slack there
     verify_brake: bool = True  # still outside: brake along the planned path (when that is inside)
+    verify_brake_centre_line: bool = True  # ... and along the corridor's centre line when that leaves less
     verify_rate_relax: float = 4.0  # outside within the first hard_stages: rate limits x this there
     relinearize_on_rollout: bool = True  # linearise around the rollout of the last controls
     trust_a: float = 3.0  # trust region of one SQP step on a (m/s^2); <= 0: none
@@ -1569,7 +1570,7 @@ class MPC:
             brake_path = "plan"
             Xb, Ub = brake_along_path(x0, u_prev, st.X, st.Uq, cfg)
             db = footprint_violation(Xb, cor.polygon, cfg.length_m, cfg.width_m)
-            if db.max() > tol:  # still outside: braking along the corridor's centre line may stay in
+            if db.max() > tol and cfg.verify_brake_centre_line:  # still outside: the centre line may stay in
                 Xg, Ug = initial_guess(x0, cor, cfg, float(x0[3]))
                 Xc, Uc = brake_along_path(x0, u_prev, Xg, rate_feasible(Ug, u_prev, cfg), cfg)
                 dc = footprint_violation(Xc, cor.polygon, cfg.length_m, cfg.width_m)
