@@ -311,7 +311,6 @@ class Expert:
             self.stop_lane = tuple(ego.lane_index)  # the approach lane; its end is the stop line
         self.target_lane_id: int | None = None
         self.lane_change_started = False
-        self.steps_taken = 0
         if self.command in ("change_lane_left", "change_lane_right"):
             a, b, k = ego.lane_index
             self.target_lane_id = int(k) + LANE_CHANGE_OFFSET[self.command]
@@ -582,8 +581,7 @@ class Expert:
         # Lane change: switch the target lane once it is safe; meanwhile seek a gap (drop behind
         # a blocking leader of the target lane, let a faster blocking follower pass).
         speed_bias = math.inf
-        delay_over = self.steps_taken * self.scenario.dt >= c.lane_change_delay_s - 1e-9
-        self.steps_taken += 1
+        delay_over = float(self.u.time) >= c.lane_change_delay_s - 1e-9  # env time since reset [s]
         if self.target_lane_id is not None and not self.lane_change_started and delay_over:
             a, b, _ = g.target_lane_index
             target = (a, b, self.target_lane_id)

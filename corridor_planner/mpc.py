@@ -1023,6 +1023,14 @@ def brake_along_path(x0: np.ndarray, u_prev: np.ndarray, X: np.ndarray, U: np.nd
     return Xb, Ub
 
 
+def braked_along(x0: np.ndarray, u_prev: np.ndarray, X: np.ndarray, U: np.ndarray, cor: Corridor,
+                 cfg: MPCConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """brake_along_path on the path of (X, U) and its footprint depth in `cor`: (states, controls,
+    depth per stage (m)); the candidates of the braking fallbacks."""
+    Xb, Ub = brake_along_path(x0, u_prev, np.asarray(X), U, cfg)
+    return Xb, Ub, footprint_violation(Xb, cor.polygon, cfg.length_m, cfg.width_m)
+
+
 def initial_guess(x0: np.ndarray, cor: Corridor, cfg: MPCConfig, target_speed: float,
                   stop: StopLine | None = None):
     """Cold start: drive along the centre line at a feasible speed profile with feed-forward steering."""
@@ -1481,8 +1489,7 @@ class MPC:
                     paths.append(initial_guess(x0, corridor, cfg, float(x0[3])))
                     for Xg, Ug in paths:
                         Ug = rate_feasible(np.asarray(Ug, dtype=np.float64), u_prev, cfg)
-                        Xb, Ub = brake_along_path(x0, u_prev, np.asarray(Xg), Ug, cfg)
-                        db = footprint_violation(Xb, corridor.polygon, cfg.length_m, cfg.width_m)
+                        Xb, Ub, db = braked_along(x0, u_prev, Xg, Ug, corridor, cfg)
                         if db.max() < depth.max():
                             X, U, depth = Xb, Ub, db
         except Exception:
@@ -1568,12 +1575,10 @@ class MPC:
         brake_path = None
         if depth.max() > tol and not stop.overrun and cfg.verify_brake:
             brake_path = "plan"
-            Xb, Ub = brake_along_path(x0, u_prev, st.X, st.Uq, cfg)
-            db = footprint_violation(Xb, cor.polygon, cfg.length_m, cfg.width_m)
+            Xb, Ub, db = braked_along(x0, u_prev, st.X, st.Uq, cor, cfg)
             if db.max() > tol and cfg.verify_brake_centre_line:  # still outside: the centre line may stay in
                 Xg, Ug = initial_guess(x0, cor, cfg, float(x0[3]))
-                Xc, Uc = brake_along_path(x0, u_prev, Xg, rate_feasible(Ug, u_prev, cfg), cfg)
-                dc = footprint_violation(Xc, cor.polygon, cfg.length_m, cfg.width_m)
+                Xc, Uc, dc = braked_along(x0, u_prev, Xg, rate_feasible(Ug, u_prev, cfg), cor, cfg)
                 if dc.max() < db.max():
                     Xb, Ub, db, brake_path = Xc, Uc, dc, "centre_line"
             if db.max() < depth.max():
