@@ -152,35 +152,52 @@ def run_episode(index: int, cfg: CollectConfig, out_dir: str) -> dict:
         return summary
 
     poses_a = np.asarray(poses)
+    steps_logged = [s for s, _ in frames]
+    future = np.stack([poses_a[s + 1:s + 1 + horizon] for s in steps_logged])
+    return write_labelled_episode(out_dir, name, cam, cfg, [f for _, f in frames], steps_logged,
+                                  poses_a[steps_logged], np.asarray(speeds)[steps_logged],
+                                  np.asarray(actions)[steps_logged], future, command, dt, summary,
+                                  {"frame_stride": stride, "camera": cam_cfg.to_dict()})
+
+
+def write_labelled_episode(out_dir: str | os.PathLike, name: str, cam: FrontCamera, cfg: CollectConfig,
+                           frames: list, steps: list[int], ego_pose: np.ndarray, ego_speed: np.ndarray,
+                           action: np.ndarray, future_pose: np.ndarray, command: str, dt: float,
+                           summary: dict, extra_meta: dict | None = None) -> dict:
+    """Label the logged frames and write the episode file (perception.data format) and its summary,
+    atomically. frames: the front camera's frames; steps: their policy steps; ego_pose (T, 3) and
+    future_pose (T, F, 3): ISO world poses [m, rad] of the ego at each frame and at t + dt .. t + F dt
+    (whoever drove them: the expert's own log, or an expert branch from the frame); ego_speed (T,) m/s;
+    action (T, 2) normalized. Returns the summary with the label figures added."""
     H, W = cam.H, cam.W
     T = len(frames)
-    M = max([len(f.footprints) for _, f in frames] + [1])
+    M = max([len(f.footprints) for f in frames] + [1])
     arr = {
-        "image": np.stack([f.image for _, f in frames]),
-        "road_mask": np.stack([f.road_mask for _, f in frames]),
-        "obstacle_mask": np.stack([f.obstacle_mask for _, f in frames]),
+        "image": np.stack([f.image for f in frames]),
+        "road_mask": np.stack([f.road_mask for f in frames]),
+        "obstacle_mask": np.stack([f.obstacle_mask for f in frames]),
         "label_mask": np.zeros((T, H, W), bool),
         "raw_label_mask": np.zeros((T, H, W), bool),
         "contour": np.full((T, cfg.label.n_points, 2), np.nan, np.float32),
         "valid": np.zeros(T, bool),
         "reason": np.array([""] * T, dtype="<U32"),
-        "step": np.array([s for s, _ in frames], np.int64),
-        "ego_pose": poses_a[[s for s, _ in frames]],
-        "ego_speed": np.asarray(speeds)[[s for s, _ in frames]],
-        "action": np.asarray(actions)[[s for s, _ in frames]],
-        "future_pose": np.stack([poses_a[s + 1:s + 1 + horizon] for s, _ in frames]),
+        "step": np.asarray(steps, np.int64),
+        "ego_pose": np.asarray(ego_pose, float),
+        "ego_speed": np.asarray(ego_speed, float),
+        "action": np.asarray(action, float),
+        "future_pose": np.asarray(future_pose, float),
         "obstacle_footprint": np.full((T, M, 4, 2), np.nan),
         "obstacle_box": np.full((T, M, 4), np.nan),
         "obstacle_count": np.zeros(T, np.int64),
         "command": np.full(T, command_id(command), np.int64),
     }
     stats = {"obstacle_overlap": [], "offroad_overlap": [], "contour_iou": []}
-    for j, (s, f) in enumerate(frames):
+    for j, f in enumerate(frames):
         m = len(f.footprints)
         arr["obstacle_footprint"][j, :m] = f.footprints
         arr["obstacle_box"][j, :m] = f.boxes
         arr["obstacle_count"][j] = m
-        fut = relative_poses(arr["future_pose"][j], poses_a[s])
+        fut = relative_poses(arr["future_pose"][j], arr["ego_pose"][j])
         lab = make_label(cam.rig, fut, f.footprints, f.obstacle_mask, dt, cfg.label)
         arr["valid"][j], arr["reason"][j] = lab.valid, lab.reason
         arr["raw_label_mask"][j] = lab.raw_mask
@@ -190,13 +207,14 @@ def run_episode(index: int, cfg: CollectConfig, out_dir: str) -> dict:
             stats["obstacle_overlap"].append(obstacle_overlap(lab.mask, f.obstacle_mask))
             stats["offroad_overlap"].append(offroad_overlap(lab.mask, f.road_mask))
             stats["contour_iou"].append(iou(lab.mask, lab.raw_mask))
-    meta = {**summary, "format_version": FORMAT_VERSION, "dt": dt, "frame_stride": stride,
-            "rig": cam.rig.to_dict(), "label": cfg.label.to_dict(), "camera": cam_cfg.to_dict(),
-            "traffic": cfg.traffic, "frames": T, "valid_frames": int(arr["valid"].sum())}
+    meta = {**summary, "format_version": FORMAT_VERSION, "dt": dt, "rig": cam.rig.to_dict(),
+            "label": cfg.label.to_dict(), "traffic": cfg.traffic, "frames": T,
+            "valid_frames": int(arr["valid"].sum()), **(extra_meta or {})}
     write_episode(Path(out_dir) / f"{name}.npz", arr, meta)
     reasons: dict[str, int] = {}
     for r in arr["reason"]:
         reasons[str(r)] = reasons.get(str(r), 0) + 1
+    summary = dict(summary)
     summary.update(frames=T, valid_frames=int(arr["valid"].sum()), reasons=reasons,
                    **{f"sum_{k}": float(np.sum(v)) for k, v in stats.items()})
     atomic_write_json(Path(out_dir) / "summaries" / f"{name}.json", summary)
