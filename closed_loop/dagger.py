@@ -13,8 +13,10 @@ expert at that step, driven by the expert for the label horizon (4 s). The label
 branch's future ego poses exactly as `collect` makes it from the expert's own log (perception.labels:
 footprints cut at the first one that overlaps another vehicle as it is in the frame, the image cut,
 the 50-point contour), so a frame whose branch brakes or meets a vehicle gets a short corridor. A
-branch in which even the expert crashes (the learned driver can leave it no way out) is held still
-from `branch_crash_margin_s` before the crash, so its label ends short of the crash point.
+branch in which the expert crashes (a committed expert drives on into a crossing vehicle's path) is
+tried again with full braking and the expert's steering (`branch_brake_alternative`); where that
+crashes later or not at all, it labels the frame. A branch that still crashes is held still from
+`branch_crash_margin_s` before the crash, so its label ends short of the crash point.
 
 The expert is stepped alongside the learned driver (its `act` is called once per `env.step`, its
 action discarded unless the mixture picks it), so its own state (route progress, committed at the
@@ -65,6 +67,10 @@ class DaggerConfig:
     # from this long before the crash: its label ends short of the crash point instead of running
     # into it [s]
     branch_crash_margin_s: float = 1.0
+    # a branch in which the expert crashes is tried again with full braking (the expert's steering);
+    # where that crashes later or not at all, it labels the frame: a committed expert drives on into
+    # a crossing vehicle's path, braking shows the corridor that stops short of it
+    branch_brake_alternative: bool = True
     torch_threads: int = 1
 
     def to_dict(self) -> dict:
@@ -73,17 +79,24 @@ class DaggerConfig:
         return d
 
 
-def expert_branch(env, expert, steps: int) -> tuple[np.ndarray, int | None]:
-    """Drive deep copies of `env` and its `expert` for `steps` policy steps with the expert.
+def expert_branch(env, expert, steps: int, brake: bool = False) -> tuple[np.ndarray, int | None]:
+    """Drive deep copies of `env` and its `expert` for `steps` policy steps with the expert
+    (brake=True: with the expert's steering but full braking, to a standstill and never into reverse).
     Returns the branch's ego poses after each step, (steps, 3) ISO world [x m, y m, yaw rad], and
     the index of the first step after which the branch ego had crashed (None: it did not). The
     originals are not touched (their random generators included)."""
     env_b, expert_b = copy.deepcopy((env, expert))
     u = env_b.unwrapped
+    lo, hi = expert_b.acc_range
+    dt = expert_b.scenario.dt
     poses = np.empty((steps, 3))
     crash = None
     for k in range(steps):
-        env_b.step(expert_b.act())
+        a = expert_b.act()
+        if brake:
+            acc = -min(-lo, max(float(u.vehicle.speed), 0.0) / dt)
+            a[0] = (acc - lo) / (hi - lo) * 2.0 - 1.0
+        env_b.step(a)
         poses[k] = vehicle_world_pose(u.vehicle)
         if crash is None and u.vehicle.crashed:
             crash = k
@@ -146,7 +159,7 @@ def run_episode(index: int, cfg: DaggerConfig, out_dir: str) -> dict:
     margin = int(round(cfg.branch_crash_margin_s / dt))
     limit = int(min(cfg.max_steps, sc.max_steps) if cfg.max_steps else sc.max_steps)
     frames, steps, poses, speeds, actions, futures = [], [], [], [], [], []
-    branch_crashed = 0
+    branch_crashed = branch_braked = 0
     expert_steps = fallbacks = 0
     t0 = time.perf_counter()
     status = mon.status(env)
@@ -157,6 +170,11 @@ def run_episode(index: int, cfg: DaggerConfig, out_dir: str) -> dict:
         if step % k == 0:
             pose = vehicle_world_pose(ego)
             fut, crash = expert_branch(env, expert, horizon)
+            if crash is not None and cfg.branch_brake_alternative:
+                fut_b, crash_b = expert_branch(env, expert, horizon, brake=True)
+                if crash_b is None or crash_b > crash:
+                    fut, crash = fut_b, crash_b
+                    branch_braked += 1
             frames.append(frame)
             steps.append(step)
             poses.append(pose)
@@ -181,7 +199,7 @@ def run_episode(index: int, cfg: DaggerConfig, out_dir: str) -> dict:
                "scenario_class": sc.scenario_class, "steps": step + 1, "success": bool(status.success),
                "timeout": bool(status.timeout), "crashed": bool(status.crashed), "lane_change_delay_s": delay,
                "driver": "contourdiff", "expert_steps": expert_steps, "planner_fallbacks": fallbacks,
-               "branch_crashed": branch_crashed, "seconds": time.perf_counter() - t0}
+               "branch_crashed": branch_crashed, "branch_braked": branch_braked, "seconds": time.perf_counter() - t0}
     name = f"ep_{index:06d}"
     if not frames:
         summary["dropped"] = "no_frames"
@@ -245,6 +263,7 @@ def dagger(out_dir: str | os.PathLike, episodes: int, cfg: DaggerConfig, workers
         "crashed": sum(s["crashed"] for s in summaries),
         "success": sum(s["success"] for s in summaries),
         "branch_crashed_frames": sum(s["branch_crashed"] for s in summaries),
+        "branch_braked_frames": sum(s.get("branch_braked", 0) for s in summaries),
         "planner_fallbacks": sum(s["planner_fallbacks"] for s in summaries),
     }
     atomic_write_json(out / MANIFEST, manifest)
@@ -264,12 +283,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--traffic", type=float, default=1.0)
     ap.add_argument("--randomize-appearance", action="store_true")
     ap.add_argument("--max-steps", type=int, default=None)
+    ap.add_argument("--no-brake-alternative", action="store_true",
+                    help="label a branch in which the expert crashes as it is (held still before the crash), "
+                         "without trying full braking first (how data/dagger1 was made)")
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
     try:
         cc = CollectConfig(seed=args.seed, commands=parse_commands(args.commands), traffic=args.traffic,
                            randomize_appearance=args.randomize_appearance)
-        cfg = DaggerConfig(collect=cc, checkpoint=args.checkpoint, beta=args.beta, max_steps=args.max_steps)
+        cfg = DaggerConfig(collect=cc, checkpoint=args.checkpoint, beta=args.beta, max_steps=args.max_steps,
+                           branch_brake_alternative=not args.no_brake_alternative)
         m = dagger(args.out, args.episodes, cfg, workers=args.workers, progress=not args.quiet)
     except (ValueError, FileNotFoundError) as e:
         print(f"dagger: error: {e}", file=sys.stderr)

@@ -68,3 +68,27 @@ def test_expert_driven_dagger_gives_collects_labels(tmp_path):
         dagger(tmp_path / "dagger", 1, DaggerConfig(collect=cc, beta=0.5, max_steps=9), workers=1, progress=False)
     with pytest.raises(ValueError, match="beta"):
         dagger(tmp_path / "x", 1, DaggerConfig(collect=cc, beta=1.5), workers=1, progress=False)
+
+
+def test_braking_branch_stops_without_reversing():
+    sc = get_scenario("intersection")
+    env = make_env(sc, "go_straight", 32)
+    ex = Expert(env, "go_straight", sc)
+    for _ in range(5):
+        env.step(ex.act())
+    before = vehicle_world_pose(env.unwrapped.vehicle)
+    v0 = float(env.unwrapped.vehicle.speed)
+    fut, crash = expert_branch(env, ex, 30, brake=True)
+    np.testing.assert_array_equal(vehicle_world_pose(env.unwrapped.vehicle), before)  # original untouched
+    assert crash is None and v0 > 3.0
+    step = np.linalg.norm(np.diff(np.vstack([before, fut])[:, :2], axis=0), axis=1)
+    # full braking (5 m/s^2 at 10 Hz): each step covers at most what the last one did; stops for good
+    assert np.all(np.diff(step) <= 1e-9)
+    assert step[-1] < 1e-9
+    travelled = step.sum()
+    assert travelled <= v0 ** 2 / (2 * 5.0) + v0 * 0.1 + 1e-6  # no farther than the braking distance
+    # never backwards: every step goes the way the car faces
+    d = np.diff(np.vstack([before, fut])[:, :2], axis=0)
+    heading = np.vstack([before, fut])[:-1, 2]
+    assert np.all(d[:, 0] * np.cos(heading) + d[:, 1] * np.sin(heading) >= -1e-9)
+    env.close()
