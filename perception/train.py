@@ -59,6 +59,9 @@ class TrainConfig:
     # one manoeuvre classifier; follow_lane where the label shows no lane change: the ego waiting
     # for a gap, or the change still beyond the label's reach)
     lane_change_tokens: str = "episode"
+    # draw training frames so that every command (its training token) is equally likely, whatever its
+    # frame count: DAgger-style sets are lopsided (the learned driver stalls on some commands)
+    balance_commands: bool = False
     model: ModelConfig = field(default_factory=ModelConfig)
     # x0 prediction: measured better than the paper's epsilon for few-step DDIM (README)
     scheduler: SchedulerConfig = field(default_factory=lambda: SchedulerConfig(prediction_type="sample"))
@@ -140,6 +143,17 @@ def command_templates(contours: torch.Tensor, commands: torch.Tensor) -> torch.T
     overall = contours.mean(0)
     return torch.stack([contours[commands == c].mean(0) if (commands == c).any() else overall
                         for c in range(len(COMMANDS))])
+
+
+def frame_weights(commands: torch.Tensor) -> torch.Tensor:
+    """(F,) sampling weights of the training frames, given their command ids (F,) int: each command
+    present gets the same total weight, shared equally by its frames (they sum to 1)."""
+    commands = torch.as_tensor(commands).long()
+    if commands.ndim != 1 or len(commands) == 0:
+        raise ValueError(f"commands must be a non-empty (F,) tensor, got shape {tuple(commands.shape)}")
+    counts = torch.bincount(commands)
+    w = 1.0 / counts[commands].double()
+    return w / w.sum()
 
 
 class EMA:
@@ -285,11 +299,11 @@ def train(data_dir, run_dir: str, cfg: TrainConfig, progress: bool = True, stop_
     if state_json.exists():
         meta = json.loads(state_json.read_text())
         # may change on resume (as may the data): a fine-tune may relabel the lane-change tokens
-        free = ("iters", "threads", "lane_change_tokens")
+        free = ("iters", "threads", "lane_change_tokens", "balance_commands")
         same = {k: v for k, v in meta["config"].items() if k not in free}
         if same != {k: v for k, v in json.loads(json.dumps(cfg.to_dict())).items() if k not in free}:
             raise ValueError(f"{run} holds a run with another configuration (only --iters, --threads, "
-                             f"--lane-change-tokens and the data may change on resume); use another --out")
+                             f"--lane-change-tokens, --balance-commands and the data may change on resume); use another --out")
         t = load_tensors(run / "state.safetensors")
         model.load_state_dict({k[6:]: v for k, v in t.items() if k.startswith("model.")})
         ema.shadow = {k[4:]: v for k, v in t.items() if k.startswith("ema.")}
@@ -331,8 +345,12 @@ def train(data_dir, run_dir: str, cfg: TrainConfig, progress: bool = True, stop_
     model.train()
     t_last = time.time()
     end = cfg.iters if stop_at is None else min(cfg.iters, stop_at)
+    weights = frame_weights(train_set["command"]) if cfg.balance_commands else None
     while step < end:
-        idx = torch.randint(0, F_train, (cfg.batch,), generator=g)
+        if weights is None:
+            idx = torch.randint(0, F_train, (cfg.batch,), generator=g)
+        else:
+            idx = torch.multinomial(weights, cfg.batch, replacement=True, generator=g)
         for pg in opt.param_groups:
             pg["lr"] = lr_at(step, cfg)
         loss = method.loss(train_set, idx, g)
@@ -387,9 +405,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--lane-change-tokens", choices=("episode", "label"), default=TrainConfig.lane_change_tokens,
                     help="command token of lane-change episodes' frames: the episode's, or the lane change "
                          "only where the label shows it (else follow_lane)")
+    ap.add_argument("--balance-commands", action="store_true",
+                    help="draw frames so that every command is equally likely (may change on resume)")
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
-    cfg = TrainConfig(method=args.method, iters=args.iters, batch=args.batch, lr=args.lr, seed=args.seed,
+    cfg = TrainConfig(balance_commands=args.balance_commands, method=args.method, iters=args.iters, batch=args.batch, lr=args.lr, seed=args.seed,
                       val_interval=args.val_interval, threads=args.threads,
                       lane_change_tokens=args.lane_change_tokens,
                       scheduler=SchedulerConfig(prediction_type=args.prediction_type))

@@ -89,3 +89,22 @@ def test_lane_change_tokens_from_the_label():
     with pytest.raises(ValueError, match="lane_change_tokens"):
         from perception.train import load_split
         load_split("nowhere", TrainConfig(lane_change_tokens="sometimes"))
+
+
+def test_balanced_frame_weights():
+    import torch
+
+    from perception.train import frame_weights
+
+    cmds = torch.tensor([0, 0, 0, 3, 4, 4])
+    w = frame_weights(cmds)
+    np.testing.assert_allclose(w.sum().item(), 1.0)
+    # each command present carries a third of the weight, split equally among its frames
+    for c, n in ((0, 3), (3, 1), (4, 2)):
+        np.testing.assert_allclose(w[cmds == c].numpy(), np.full(n, 1 / (3 * n)), rtol=1e-12)
+    g = torch.Generator().manual_seed(0)
+    draws = cmds[torch.multinomial(w, 30000, replacement=True, generator=g)]
+    share = torch.bincount(draws, minlength=5).double() / 30000
+    np.testing.assert_allclose(share[[0, 3, 4]].numpy(), np.full(3, 1 / 3), atol=0.01)
+    with pytest.raises(ValueError, match="non-empty"):
+        frame_weights(torch.tensor([], dtype=torch.long))
