@@ -275,15 +275,9 @@ def build_manifest(out_dir: Path, cfg: CollectConfig, n_episodes: int) -> dict:
     }
 
 
-def collect(out_dir: str | os.PathLike, episodes: int, cfg: CollectConfig, workers: int = 1,
-            progress: bool = True) -> dict:
-    """Collect `episodes` episodes into out_dir (resuming), write and return the manifest."""
-    if episodes <= 0:
-        raise ValueError(f"--episodes must be a positive number, got {episodes}")
-    if workers <= 0:
-        raise ValueError(f"--workers must be >= 1, got {workers}")
-    for c in cfg.commands:
-        command_id(c)
+def prepare_output(out_dir: str | os.PathLike, config_name: str, config: dict) -> Path:
+    """The dataset folder, created and checked writable; its saved configuration (`config_name`) is
+    written on first use and must equal `config` on a resume (ValueError otherwise)."""
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise ValueError(f"output path {out} exists and is not a folder")
@@ -294,30 +288,51 @@ def collect(out_dir: str | os.PathLike, episodes: int, cfg: CollectConfig, worke
         probe.unlink()
     except OSError as e:
         raise ValueError(f"cannot write to output folder {out}: {e}") from e
-    cfg_file = out / "collect_config.json"
+    cfg_file = out / config_name
     if cfg_file.exists():
-        old = json.loads(cfg_file.read_text())
-        if old != json.loads(json.dumps(cfg.to_dict())):
+        if json.loads(cfg_file.read_text()) != json.loads(json.dumps(config)):
             raise ValueError(f"{out} was collected with another configuration (seed, commands, traffic, ...); "
                              f"see {cfg_file}; use another --out or the same options to resume")
     else:
-        atomic_write_json(cfg_file, cfg.to_dict())
-    todo = [i for i in range(episodes)
-            if not (out / f"ep_{i:06d}.npz").exists() or not (out / "summaries" / f"ep_{i:06d}.json").exists()]
-    todo = [i for i in todo if not (out / "dropped" / f"ep_{i:06d}.json").exists()]
-    bar = tqdm(total=episodes, initial=episodes - len(todo), desc="collect", unit="ep", disable=not progress,
+        atomic_write_json(cfg_file, config)
+    return out
+
+
+def run_episodes(run_fn, episodes: int, cfg, out: Path, workers: int, progress: bool, desc: str) -> None:
+    """Run `run_fn(i, cfg, str(out))` for every episode i < episodes that has neither its file and
+    summary nor a drop record in `out` (so a rerun resumes), on `workers` processes, with a progress bar."""
+    def done(i: int) -> bool:
+        name = f"ep_{i:06d}"
+        return ((out / f"{name}.npz").exists() and (out / "summaries" / f"{name}.json").exists()) \
+            or (out / "dropped" / f"{name}.json").exists()
+
+    todo = [i for i in range(episodes) if not done(i)]
+    bar = tqdm(total=episodes, initial=episodes - len(todo), desc=desc, unit="ep", disable=not progress,
                file=sys.stderr)
     if workers == 1:
         for i in todo:
-            run_episode(i, cfg, str(out))
+            run_fn(i, cfg, str(out))
             bar.update(1)
     else:
         with ProcessPoolExecutor(max_workers=workers) as ex:
-            futs = [ex.submit(run_episode, i, cfg, str(out)) for i in todo]
+            futs = [ex.submit(run_fn, i, cfg, str(out)) for i in todo]
             for f in as_completed(futs):
                 f.result()
                 bar.update(1)
     bar.close()
+
+
+def collect(out_dir: str | os.PathLike, episodes: int, cfg: CollectConfig, workers: int = 1,
+            progress: bool = True) -> dict:
+    """Collect `episodes` episodes into out_dir (resuming), write and return the manifest."""
+    if episodes <= 0:
+        raise ValueError(f"--episodes must be a positive number, got {episodes}")
+    if workers <= 0:
+        raise ValueError(f"--workers must be >= 1, got {workers}")
+    for c in cfg.commands:
+        command_id(c)
+    out = prepare_output(out_dir, "collect_config.json", cfg.to_dict())
+    run_episodes(run_episode, episodes, cfg, out, workers, progress, "collect")
     manifest = build_manifest(out, cfg, episodes)
     atomic_write_json(out / MANIFEST, manifest)
     return manifest

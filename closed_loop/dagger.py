@@ -37,18 +37,16 @@ import math
 import os
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
 
 from perception.commands import command_id
 from perception.data import MANIFEST, atomic_write_json
 
 from closed_loop.collect import (CollectConfig, build_manifest, episode_job, lane_change_delay, parse_commands,
-                                 write_labelled_episode)
+                                 prepare_output, run_episodes, write_labelled_episode)
 from closed_loop.frames import vehicle_world_pose
 from closed_loop.front_camera import FrontCamera
 
@@ -226,34 +224,8 @@ def dagger(out_dir: str | os.PathLike, episodes: int, cfg: DaggerConfig, workers
     from closed_loop.planners import check_checkpoint
 
     cfg = replace(cfg, checkpoint=str(check_checkpoint(cfg.checkpoint)))
-    out = Path(out_dir)
-    if out.exists() and not out.is_dir():
-        raise ValueError(f"output path {out} exists and is not a folder")
-    out.mkdir(parents=True, exist_ok=True)
-    cfg_file = out / "dagger_config.json"
-    if cfg_file.exists():
-        old = json.loads(cfg_file.read_text())
-        if old != json.loads(json.dumps(cfg.to_dict())):
-            raise ValueError(f"{out} was collected with another configuration; see {cfg_file}; "
-                             f"use another --out or the same options to resume")
-    else:
-        atomic_write_json(cfg_file, cfg.to_dict())
-    done = lambda i: ((out / f"ep_{i:06d}.npz").exists() and (out / "summaries" / f"ep_{i:06d}.json").exists()) \
-        or (out / "dropped" / f"ep_{i:06d}.json").exists()
-    todo = [i for i in range(episodes) if not done(i)]
-    bar = tqdm(total=episodes, initial=episodes - len(todo), desc="dagger", unit="ep", disable=not progress,
-               file=sys.stderr)
-    if workers == 1:
-        for i in todo:
-            run_episode(i, cfg, str(out))
-            bar.update(1)
-    else:
-        with ProcessPoolExecutor(max_workers=workers) as ex:
-            futs = [ex.submit(run_episode, i, cfg, str(out)) for i in todo]
-            for f in as_completed(futs):
-                f.result()
-                bar.update(1)
-    bar.close()
+    out = prepare_output(out_dir, "dagger_config.json", cfg.to_dict())
+    run_episodes(run_episode, episodes, cfg, out, workers, progress, "dagger")
     manifest = build_manifest(out, cfg.collect, episodes)
     manifest["dagger"] = cfg.to_dict()
     summaries = [json.loads((out / "summaries" / f"ep_{i:06d}.json").read_text()) for i in range(episodes)
