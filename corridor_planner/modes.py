@@ -10,7 +10,7 @@ Commands (perception.commands): 0 turn_left, 1 turn_right, 2 go_straight, 3 foll
 """
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 
@@ -35,6 +35,14 @@ class SelectorConfig:
     compare_length_m: float = 25.0
     keep_max_frames: int = 30  # fallback: the previous corridor is kept at most this many frames
     keep_min_length_m: float = 4.0
+    # consensus stop line: the K samples are the model's uncertainty about the free space. The
+    # chosen corridor's usable length (its stop line for the MPC) is capped at this quantile of
+    # the usable lengths of the candidates that follow the same path (mean centre-line distance
+    # < consensus_similar_m over their common first metres; candidates too short to compare, an
+    # obstacle just ahead, always count). None: no cap (the chosen corridor's own far end).
+    stop_quantile: float | None = None
+    consensus_similar_m: float = 1.5
+    consensus_min_compare_m: float = 3.0  # shorter candidates (an obstacle right ahead) always agree
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -62,6 +70,8 @@ class Selection:
     scores: np.ndarray
     reasons: list[str] = field(default_factory=list)
     kept_frames: int = 0
+    stop_cap_m: float | None = None  # the consensus cap applied to the corridor's usable length
+    own_length_m: float | None = None  # the chosen corridor's usable length before the cap
 
 
 def centreline_distance(cor_a, cor_b, length_m: float = 25.0, motion=None) -> float:
@@ -99,6 +109,7 @@ class ModeSelector:
 
     def reset(self):
         self.prev_corridor = None
+        self.prev_cap_m: float | None = None  # the usable length the consensus cap left it
         self.prev_command: int | None = None
         self.kept_frames = 0
 
@@ -146,10 +157,17 @@ class ModeSelector:
             scores[i] = sc
         if np.isfinite(scores).any():
             i = int(np.nanargmax(scores))
-            self.prev_corridor = candidates[i].corridor
+            chosen = candidates[i].corridor
+            own = float(chosen.usable_length)
+            cap = self.consensus_length(candidates, i)
+            if cap is not None and cap < own:
+                chosen = capped(chosen, cap)
+            self.prev_corridor = chosen
+            self.prev_cap_m = float(chosen.usable_length) if chosen is not candidates[i].corridor else None
             self.prev_command = command_id(command)
             self.kept_frames = 0
-            return Selection(i, "selected", candidates[i].corridor, scores, reasons, 0)
+            return Selection(i, "selected", chosen, scores, reasons, 0,
+                             stop_cap_m=None if cap is None else float(min(cap, own)), own_length_m=own)
         # fallback: keep the previous corridor, moved into this frame
         kept = None
         if prev is not None and self.kept_frames < cfg.keep_max_frames:
@@ -157,10 +175,44 @@ class ModeSelector:
                 kept = prev.transformed(*motion)
             except Exception:
                 kept = None
+        if kept is not None and kept.ok and self.prev_cap_m is not None:
+            # the consensus cap travels with the kept corridor (moved by the ego's progress)
+            kept = capped(kept, self.prev_cap_m - float(np.hypot(motion[0], motion[1])))
         if kept is not None and kept.ok and kept.usable_length >= cfg.keep_min_length_m:
+            self.prev_cap_m = float(kept.usable_length) if self.prev_cap_m is not None else None
             self.kept_frames += 1
             self.prev_corridor = kept
             return Selection(-1, "fallback_keep", kept, scores, reasons, self.kept_frames)
         self.prev_corridor = None
+        self.prev_cap_m = None
         self.kept_frames = 0
         return Selection(-1, "fallback_brake", None, scores, reasons, 0)
+
+    def consensus_length(self, candidates: list[CandidateView], chosen: int) -> float | None:
+        """The `stop_quantile` quantile (m) of the usable lengths of the candidates that agree with
+        candidate `chosen` on the path (itself included); None when the cap is off. Candidates
+        without a corridor (failed back-projection) carry no length evidence and are left out;
+        infeasible ones that are merely short (an obstacle right ahead) count with their length."""
+        cfg = self.cfg
+        if cfg.stop_quantile is None:
+            return None
+        ref = candidates[chosen].corridor
+        lengths = []
+        for j, cv in enumerate(candidates):
+            cor = cv.corridor
+            if cor is None or len(cor.s) < 2:
+                continue
+            if j != chosen and not cor.ok and cor.reason not in ("too_short", "too_narrow"):
+                continue
+            length = max(0.0, float(cor.usable_length))
+            if j != chosen and length >= cfg.consensus_min_compare_m:
+                if centreline_distance(cor, ref, min(cfg.compare_length_m, length)) >= cfg.consensus_similar_m:
+                    continue
+            lengths.append(length)
+        return float(np.quantile(np.asarray(lengths), float(cfg.stop_quantile)))
+
+
+def capped(cor, length_m: float):
+    """The corridor with its usable length (the MPC's stop line) capped at length_m (m); the
+    polygon and the centre line are unchanged."""
+    return replace(cor, usable_length=float(min(cor.usable_length, max(0.0, length_m))), _edges=cor._edges)

@@ -464,6 +464,7 @@ class CorridorPlanner:
                     info={"solver_status": res.solver_status, "iterations": res.iterations,
                           "sqp_iterations": res.sqp_iterations, "solve_ms": res.solve_ms,
                           "max_slack_m": res.max_slack_m, "kept_frames": sel.kept_frames,
+                          "stop_cap_m": sel.stop_cap_m, "own_length_m": sel.own_length_m,
                           "target_speed": target, "backend": res.backend, **res.info})
         self._last_plan = plan
         self._u_prev = res.controls[0].copy()

@@ -105,3 +105,50 @@ def test_selector_falls_back_to_keep_then_brake(corridors):
     bad = CandidateView(None, None, False, "nan")
     sel = ModeSelector().select([bad], "follow_lane")
     assert sel.mode == "fallback_brake" and sel.reasons == ["nan"]
+
+
+def test_consensus_stop_line_caps_the_chosen_corridor():
+    """stop_quantile: the samples are the model's uncertainty about the free space; where enough of
+    the samples that follow the chosen path end early, its stop line (usable length) moves there."""
+    def straight(L):
+        return build_corridor(corridor_polygon(path_poses("straight", L), 1.5))
+
+    lengths = [40.0, 38.0, 36.0, 12.0, 12.5, 35.0]
+    cands = _views([straight(L) for L in lengths])
+    own = ModeSelector().select(cands, "go_straight")  # the default: no cap, the longest wins
+    assert own.index == 0 and own.stop_cap_m is None
+    assert own.corridor.usable_length == pytest.approx(cands[0].corridor.usable_length)
+    sel = ModeSelector(SelectorConfig(stop_quantile=0.2)).select(cands, "go_straight")
+    u = sorted(c.corridor.usable_length for c in cands)
+    want = np.quantile(u, 0.2)  # = the 2nd shortest of 6: two samples saying "stop" are enough
+    assert sel.index == 0 and sel.stop_cap_m == pytest.approx(want) and want < 13.0
+    assert sel.corridor.usable_length == pytest.approx(want)
+    assert sel.own_length_m == pytest.approx(cands[0].corridor.usable_length)
+    assert sel.corridor.polygon.equals(cands[0].corridor.polygon)  # geometry unchanged
+    # one short outlier is not enough at this quantile
+    one = _views([straight(L) for L in (40.0, 38.0, 36.0, 12.0, 37.0, 35.0)])
+    sel = ModeSelector(SelectorConfig(stop_quantile=0.2)).select(one, "go_straight")
+    assert sel.corridor.usable_length > 34.0
+    # short samples that take another path (a left turn) are not evidence about this one
+    turns = [build_corridor(corridor_polygon(path_poses("left_turn", 25.0, radius_m=8.0), 1.5)) for _ in range(2)]
+    other = _views([straight(L) for L in (40.0, 38.0, 36.0, 35.0)] + turns)
+    sel = ModeSelector(SelectorConfig(stop_quantile=0.2)).select(other, "go_straight")
+    assert sel.corridor.usable_length > 34.0
+    # a sample too short to compare (an obstacle right ahead) always counts
+    near = _views([straight(L) for L in (40.0, 38.0, 36.0, 35.0)]) + _views([straight(2.0)] * 2)
+    sel = ModeSelector(SelectorConfig(stop_quantile=0.2)).select(near, "go_straight")
+    assert sel.corridor.usable_length < 3.0
+
+
+def test_consensus_cap_travels_with_a_kept_corridor():
+    def straight(L):
+        return build_corridor(corridor_polygon(path_poses("straight", L), 1.5))
+
+    s = ModeSelector(SelectorConfig(stop_quantile=0.2))
+    sel = s.select(_views([straight(L) for L in (40.0, 39.0, 20.0, 20.5, 38.0, 37.0)]), "go_straight")
+    cap = sel.corridor.usable_length
+    assert cap < 21.0
+    right = build_corridor(corridor_polygon(path_poses("right_turn", 45.0), 1.5))
+    kept = s.select(_views([right]), "go_straight", motion=(2.0, 0.0, 0.0))  # no straight candidate
+    assert kept.mode == "fallback_keep"
+    assert kept.corridor.usable_length == pytest.approx(cap - 2.0, abs=0.05)
