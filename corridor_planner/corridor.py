@@ -55,6 +55,11 @@ class CorridorConfig:
     repair_width: bool = True
     repair_clearance_m: float = 0.15
     repair_max_deficit_m: float = 0.10
+    # ... plus this much per metre of range from the ego (m/m): a contour point e px off in the
+    # image is ~e * d / f m off on the ground at range d (f: the focal length in px), so a corridor
+    # predicted from an image is, far away, only as exact as its pixels. 0: a fixed tolerance (ground
+    # truth); the planner sets it from its camera (PlannerConfig.repair_px)
+    repair_deficit_per_m: float = 0.0
     repair_max_swing_m: float = 1.0  # cap of the curve allowance (see _turn_extents)
     min_usable_length_m: float = 4.0  # shorter usable corridors fail the feasibility check
     back_extension_m: float = 2.0  # centre line continued straight behind the ego (s < 0)
@@ -338,7 +343,8 @@ def build_corridor(polygon, cfg: CorridorConfig = CorridorConfig(), start=(0.0, 
     if cfg.repair_width:
         # sections at most `repair_max_deficit_m` narrower than the car are widened to the repaired
         # width (a tube along the centre line); narrower ones end the usable corridor
-        narrow0 = ((hi - lo) < cfg.vehicle_width_m - cfg.repair_max_deficit_m) & (ss >= 0)
+        deficit = cfg.repair_max_deficit_m + cfg.repair_deficit_per_m * np.hypot(cen[:, 0] - p[0], cen[:, 1] - p[1])
+        narrow0 = ((hi - lo) < cfg.vehicle_width_m - deficit) & (ss >= 0)
         n_rep = int(np.argmax(narrow0)) if narrow0.any() else len(ss)
         half = cfg.vehicle_width_m / 2 + cfg.repair_clearance_m
         # on a curve the rear swings in and the front swings out (kinematic bicycle)

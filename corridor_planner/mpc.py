@@ -105,6 +105,12 @@ class MPCConfig:
     relinearize_on_rollout: bool = True  # linearise around the rollout of the last controls
     trust_a: float = 3.0  # trust region of one SQP step on a (m/s^2); <= 0: none
     trust_delta: float = 0.1  # ... and on delta (rad)
+    # a solve whose QPs fail with the trust region (hard, then soft: infeasible or not converged)
+    # is tried once more without it, soft, before the braking fallback. A trust region around a
+    # guess that moves (a shifted or cold guess accelerating or braking) can forbid the plan that
+    # the car needs, e.g. standing still or creeping at a low speed in a tight corridor; the
+    # rescued plan's footprint is verified like every other (info["trust_relaxed"])
+    rescue_without_trust: bool = True
     # OSQP
     eps_abs: float = 1e-3
     eps_rel: float = 1e-3
@@ -1119,12 +1125,14 @@ class OsqpMPC:
                     warm_starting=True, adaptive_rho=True, check_termination=5, rho=c.osqp_rho)
 
     def build(self, x0, u_prev, Xbar, Ubar, sd: StageData, hard_stages: int,
-              relax: float = 1.0) -> tuple[QPData, np.ndarray, np.ndarray]:
+              relax: float = 1.0, trust_region: bool = True) -> tuple[QPData, np.ndarray, np.ndarray]:
         """The step-form QP at the linearisation point (Xbar, Ubar); also returns Px, Ax data.
         relax > 1: the first hard_stages' rate limits are that much wider and there is no trust
-        region (footprint verification: the car must get back inside at once)."""
+        region (footprint verification: the car must get back inside at once); trust_region=False:
+        no trust region either (the rescue solve)."""
         A, B, F = linearize_fast(Xbar[:-1], Ubar, self.cfg.dt, self.cfg.wheelbase_m)
-        trust = None if (self.cfg.trust_a <= 0 or relax > 1.0) else (self.cfg.trust_a, self.cfg.trust_delta)
+        off = self.cfg.trust_a <= 0 or relax > 1.0 or not trust_region
+        trust = None if off else (self.cfg.trust_a, self.cfg.trust_delta)
         Px, q, Ax, l, u, J = self.qp.values_step(x0, u_prev, A, B, F, Xbar, Ubar, sd, hard_stages, trust,
                                                   (max(1, self.cfg.hard_stages), relax) if relax > 1.0 else None)
         cs = self.cfg.cost_scale
@@ -1138,13 +1146,13 @@ class OsqpMPC:
             self._max_iter_set = n
 
     def solve_qp(self, x0, u_prev, Xbar, Ubar, sd: StageData, hard_stages: int, z_warm=None,
-                 dual_shift: int = 0, relax: float = 1.0, max_iter: int | None = None):
+                 dual_shift: int = 0, relax: float = 1.0, max_iter: int | None = None, trust_region: bool = True):
         """One QP at the linearisation (Xbar, Ubar) -> (z (absolute), OSQP result).
 
         z_warm: primal warm start (absolute); dual_shift: stages the previous duals are moved by
         (a new frame: the guess was shifted by that many stages); relax: see build(); max_iter:
         the ADMM iterations this QP may use in all (its retries included; default: the config's)."""
-        qd, Px, Ax = self.build(x0, u_prev, Xbar, Ubar, sd, hard_stages, relax)
+        qd, Px, Ax = self.build(x0, u_prev, Xbar, Ubar, sd, hard_stages, relax, trust_region)
         self.last_qp = qd
         t_osqp = time.perf_counter()
         if self._prob is None:
@@ -1348,6 +1356,7 @@ class _SQPState:
     obj: float = float("nan")
     relaxed: bool = False
     rate_relax: float = 1.0  # > 1: first stages' rate limits widened, no trust region
+    trust_region: bool = True  # False: the rescue solve, without the SQP trust region
     budget: int = 0  # ADMM iterations this solve may use (0: unlimited)
     budget_spent: bool = False  # an iteration was skipped for the budget
     budget_overrun: bool = False  # the budget was extended for an early footprint violation
@@ -1468,8 +1477,20 @@ class MPC:
                     if res.status == "ok":
                         res.status = "ok_soft"
                     res.info["hard_relaxed"] = True
+            if (res is None and self.backend == "osqp" and cfg.rescue_without_trust and cfg.trust_a > 0):
+                fail = self._fail_status
+                self.impl.reset_warm_start()
+                res = self._solve(corridor, x0, float(target_speed), u_prev, guess, iterations, 0, t0, trust_region=False)
+                if res is not None:
+                    if res.status == "ok":
+                        res.status = "ok_soft"
+                    res.info["hard_relaxed"] = True
+                    res.info["trust_relaxed"] = True
+                else:
+                    self._fail_status = fail
             if res is None:
                 return self._brake(x0, u_prev, corridor, f"infeasible:{self._fail_status}", t0, guess)
+            res.info.setdefault("trust_relaxed", False)
             return res
         except Exception as e:  # never raise to the caller
             return self._brake(x0, u_prev, corridor, f"error:{type(e).__name__}:{e}", t0)
@@ -1498,7 +1519,7 @@ class MPC:
         return MPCResult(X, U, self.times(), False, f"braking:{reason}", self.backend,
                          solve_ms=(time.perf_counter() - t0) * 1e3, footprint_depth=depth, solver_status=reason)
 
-    def _solve(self, cor, x0, vt, u_prev, guess, iterations, hard, t0):
+    def _solve(self, cor, x0, vt, u_prev, guess, iterations, hard, t0, trust_region: bool = True):
         cfg = self.cfg
         stop = stop_line(cor, float(x0[3]), float(u_prev[0]), cfg)
         if guess is None:
@@ -1515,7 +1536,7 @@ class MPC:
         if iterations is not None:
             n_it = max(1, int(iterations))
         st = _SQPState(cor=cor, x0=x0, vt=vt, u_prev=u_prev, hard=hard, stop=stop, cold=guess is None,
-                       Xq=Xq, Uq=Uq, X=Xq, Xz=Xq,
+                       Xq=Xq, Uq=Uq, X=Xq, Xz=Xq, trust_region=trust_region,
                        budget=0 if guess is None or self.backend != "osqp" else cfg.iter_budget_warm)
         max_it = n_it + cfg.sqp_extra_iters
         depth = None
@@ -1621,7 +1642,7 @@ class MPC:
             if first and st.cold:
                 self.impl._y = None  # cold start: no duals to reuse
             z, res = self.impl.solve_qp(st.x0, st.u_prev, st.Xq, st.Uq, sd, hard_k, z_warm, shift, st.rate_relax,
-                                        max_iter=st.qp_iters())
+                                        max_iter=st.qp_iters(), trust_region=st.trust_region)
             st.status = str(res.info.status)
             st.total_iter += int(res.info.iter)
             st.budget_spent |= bool(st.budget) and st.total_iter >= st.budget

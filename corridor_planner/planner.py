@@ -52,6 +52,10 @@ class PlannerConfig:
     selector: SelectorConfig = field(default_factory=SelectorConfig)
     mpc: MPCConfig = field(default_factory=MPCConfig)
     backend: str = "osqp"  # "osqp" (default) or "casadi" (reference)
+    # image-space width tolerance of the corridor repair: sections narrower than the car by at most
+    # repair_px pixels' worth at their range (+ corridor.repair_max_deficit_m) are widened to the
+    # car; sets corridor.repair_deficit_per_m = repair_px / f (f: the rig's focal length, px). 0: off
+    repair_px: float = 0.0
     frame_dt_s: float = 0.1  # assumed time between calls when `elapsed_s` is not given
     min_target_speed_mps: float = 3.0  # target_speed=None holds max(speed, this)
     max_speed_mps: float = 60.0  # larger |speed| is rejected as a bad input
@@ -378,6 +382,9 @@ class CorridorPlanner:
               repair_width: bool | None = None) -> Plan:
         cfg = self.cfg
         ccfg = cfg.corridor if repair_width is None else replace(cfg.corridor, repair_width=bool(repair_width))
+        if cfg.repair_px > 0.0:
+            f = max(c.intrinsics.fx for c in self.rig.cameras)
+            ccfg = replace(ccfg, repair_deficit_per_m=float(cfg.repair_px) / f)
         elapsed = cfg.frame_dt_s if elapsed_s is None else float(elapsed_s)
         if not math.isfinite(elapsed) or elapsed < 0:
             raise ValueError(f"elapsed_s must be finite and >= 0, got {elapsed_s!r}")

@@ -89,3 +89,26 @@ def test_unusable_contours_have_reasons(rig):
     assert backproject_contour(rig, tiny).reason == "too_small_image"
     for r in (backproject_contour(rig, sky), backproject_contour(rig, tiny)):
         assert not r.ok and r.polygon is None
+
+
+def test_range_aware_width_repair_on_a_tapering_corridor():
+    """A straight corridor 2.0 m wide at the ego narrowing by 1 cm per metre (1.6 m at 40 m), as a
+    corridor predicted from an image gets at range: with the fixed 0.10 m tolerance it is usable
+    up to where it is 0.10 m too narrow (10 m); with 0.005 m/m more per metre of range, up to
+    where 0.01 d exceeds 0.10 + 0.005 d (d = 20 m); with 0.01 m/m everywhere."""
+    from shapely.geometry import Polygon
+    from dataclasses import replace
+    from corridor_planner.corridor import CorridorConfig
+
+    poly = Polygon([(-3.1, -1.0), (0.1, -1.0), (40.1, -0.8), (40.1, 0.8), (0.1, 1.0), (-3.1, 1.0)])  # no vertex on a section
+    base = CorridorConfig()
+    got = {}
+    for k in (0.0, 0.005, 0.01):
+        cor = build_corridor(poly, replace(base, repair_deficit_per_m=k))
+        got[k] = cor.usable_length
+        # wherever it is usable, the repaired corridor holds the car's full width
+        m = (cor.s >= 0) & (cor.s <= cor.usable_length)
+        assert (cor.hi[m] - cor.lo[m]).min() >= base.vehicle_width_m - base.width_tolerance_m
+    assert got[0.0] == pytest.approx(10.0, abs=1.0)
+    assert got[0.005] == pytest.approx(20.0, abs=1.0)
+    assert got[0.01] >= 37.0

@@ -293,3 +293,34 @@ def test_osqp_time_is_reported_per_solve(turn_corridor):
     for r in (r1, r2):
         assert 0.0 < r.info["osqp_ms"] < r.solve_ms
     assert MPC(backend="casadi").solve(turn_corridor, 8.0, 8.0).info["osqp_ms"] is None
+
+
+def test_solves_the_trust_region_forbids_are_rescued_without_it():
+    """Two solves recorded in closed loop (go_straight seed 9102, the model's corridors): braking at
+    1.9 m/s into a corridor that bends left, warm-started from the shifted braking plan, and standing
+    still at an angle to a corridor whose right edge cuts the front-right corner's way, cold. The
+    trust region around the guess (+-3 m/s^2 about a guess that brakes or accelerates) forbids the
+    plans the car needs, so every QP fails (infeasible, or not converged at max_iter), hard and
+    soft, and the car used to brake - for 80 frames in a row where it stood still. Without the
+    trust region the soft QP solves, and the rollout stays inside the corridor."""
+    from dataclasses import replace
+    from pathlib import Path
+
+    d = np.load(Path(__file__).parent / "data" / "mpc_trust_rescue.npz")
+    warm = build_corridor(d["warm_polygon"])
+    still = build_corridor(d["still_polygon"])
+    off = replace(MPCConfig(), rescue_without_trust=False)
+    guess = (d["warm_X"], d["warm_U"])
+    for cfg, want_ok in ((off, False), (MPCConfig(), True)):
+        r = MPC(cfg).solve(warm, float(d["warm_speed"]), float(d["warm_target"]), u_prev=d["warm_u_prev"],
+                           guess=tuple(np.array(g) for g in guess))
+        r0 = MPC(cfg).solve(still, 0.0, float(d["still_target"]), u_prev=(0.0, 0.0))
+        for res in (r, r0):
+            if want_ok:
+                assert res.ok and res.status == "ok_soft" and res.info["trust_relaxed"], res.status
+                assert float(res.footprint_depth.max()) <= cfg.violation_tol_m
+                assert res.states[:, 3].min() >= -1e-9
+            else:
+                assert res.status.startswith("braking:infeasible"), res.status
+    # the rescued standstill plan moves off along the corridor (it is not only a safe stop)
+    assert r0.states[-1, 0] > 1.0
