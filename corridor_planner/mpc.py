@@ -111,6 +111,7 @@ class MPCConfig:
     # the car needs, e.g. standing still or creeping at a low speed in a tight corridor; the
     # rescued plan's footprint is verified like every other (info["trust_relaxed"])
     rescue_without_trust: bool = True
+    rescue_sqp_iters: int = 1  # SQP iterations of the rescue solve (within the warm budget)
     # OSQP
     eps_abs: float = 1e-3
     eps_rel: float = 1e-3
@@ -1480,7 +1481,7 @@ class MPC:
             if (res is None and self.backend == "osqp" and cfg.rescue_without_trust and cfg.trust_a > 0):
                 fail = self._fail_status
                 self.impl.reset_warm_start()
-                res = self._solve(corridor, x0, float(target_speed), u_prev, guess, iterations, 0, t0, trust_region=False)
+                res = self._solve(corridor, x0, float(target_speed), u_prev, guess, cfg.rescue_sqp_iters if iterations is None else iterations, 0, t0, trust_region=False)
                 if res is not None:
                     if res.status == "ok":
                         res.status = "ok_soft"
@@ -1554,7 +1555,7 @@ class MPC:
                 # solution itself planned to (linearisation error), not when the corridor is
                 # simply too tight
                 planned = float(np.max(st.sc)) + cfg.lat_margin_m if st.sc is not None else 0.0
-                if depth.max() <= max(cfg.violation_tol_m, planned + cfg.violation_tol_m):
+                if depth[1:].max() <= max(cfg.violation_tol_m, planned + cfg.violation_tol_m):
                     break
         if depth is None:
             depth = footprint_violation(st.X, cor.polygon, cfg.length_m, cfg.width_m)
@@ -1566,16 +1567,19 @@ class MPC:
         n_verify, verify_stop = 0, None
         tol = cfg.violation_tol_m
         relaxed_rates = False
-        while depth.max() > tol and not stop.overrun and n_verify < cfg.verify_iters:
+        # stage 0 is the car as it is now: no plan changes it, so only stages 1.. decide (the
+        # reported depth keeps stage 0)
+        while depth[1:].max() > tol and not stop.overrun and n_verify < cfg.verify_iters:
             if not st.may_iterate(cfg.budget_min_qp_iters):
                 # out of budget: only a footprint leaving within the first stages (no time left to
                 # brake) buys one re-solve beyond it, of budget_safety_iters iterations
-                k_first = int(np.argmax(depth > tol))
+                k_first = 1 + int(np.argmax(depth[1:] > tol))
                 if relaxed_rates or cfg.budget_safety_iters <= 0 or k_first > max(1, cfg.hard_stages):
                     break
                 st.budget = st.total_iter + cfg.budget_safety_iters
                 st.budget_overrun = True
             bad = depth > tol
+            bad[0] = False
             k0 = int(np.argmax(bad))
             planned = float(np.max(st.sc[bad[1:]])) if st.sc is not None else 0.0
             early = k0 <= max(1, cfg.hard_stages) and self.backend == "osqp" and cfg.verify_rate_relax > 1.0
@@ -1591,18 +1595,18 @@ class MPC:
             if self._sqp_iteration(st) != "ok":
                 break
             depth = footprint_violation(st.X, cor.polygon, cfg.length_m, cfg.width_m)
-            if depth.max() > d_old.max():  # keep the better one
+            if depth[1:].max() > d_old[1:].max():  # keep the better one
                 st.X, st.Uq, depth = X_old, U_old, d_old
         brake_path = None
-        if depth.max() > tol and not stop.overrun and cfg.verify_brake:
+        if depth[1:].max() > tol and not stop.overrun and cfg.verify_brake:
             brake_path = "plan"
             Xb, Ub, db = braked_along(x0, u_prev, st.X, st.Uq, cor, cfg)
-            if db.max() > tol and cfg.verify_brake_centre_line:  # still outside: the centre line may stay in
+            if db[1:].max() > tol and cfg.verify_brake_centre_line:  # still outside: the centre line may stay in
                 Xg, Ug = initial_guess(x0, cor, cfg, float(x0[3]))
                 Xc, Uc, dc = braked_along(x0, u_prev, Xg, rate_feasible(Ug, u_prev, cfg), cor, cfg)
-                if dc.max() < db.max():
+                if dc[1:].max() < db[1:].max():
                     Xb, Ub, db, brake_path = Xc, Uc, dc, "centre_line"
-            if db.max() < depth.max():
+            if db[1:].max() < depth[1:].max():
                 s_c, _ = cor.project(Xb[-1:, :2])
                 verify_stop = float(s_c[0]) + cfg.length_m / 2
                 st.X, st.Uq, depth = Xb, Ub, db

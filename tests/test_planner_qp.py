@@ -324,3 +324,18 @@ def test_solves_the_trust_region_forbids_are_rescued_without_it():
                 assert res.status.startswith("braking:infeasible"), res.status
     # the rescued standstill plan moves off along the corridor (it is not only a safe stop)
     assert r0.states[-1, 0] > 1.0
+
+
+def test_a_car_already_partly_outside_still_gets_a_plan():
+    """The ego's rear sticks out of the corridor now (stage 0, which no plan can change): the solve
+    plans from there instead of failing (the footprint verification once took the maximum of an
+    empty selection and the car braked, `braking:error:ValueError`; seen in closed loop at 1.5x
+    traffic). From 10 m/s every later stage is inside."""
+    from shapely.geometry import box
+
+    cor = build_corridor(box(-1.0, -1.5, 50.0, 1.5))
+    r = MPC(MPCConfig()).solve(cor, 10.0, 10.0)
+    assert r.ok and r.status == "ok", r.status
+    assert r.footprint_depth[0] > 0.1  # reported as it is
+    assert float(r.footprint_depth[1:].max()) <= MPCConfig().violation_tol_m
+    assert r.states[-1, 0] > 20.0
