@@ -104,7 +104,8 @@ def episode_list(planners, commands, seeds, fault_settings) -> list[tuple[str, s
 
 def episode_key(rec: dict) -> tuple:
     c = rec["config"]
-    return (c["faults"], c["planner"], c["command"], int(c["seed"]), float(c["traffic"]), c.get("max_steps"))
+    return (c["faults"], c["planner"], c["command"], int(c["seed"]), float(c["traffic"]), c.get("max_steps"),
+            tuple(c.get("planner_overrides") or ()))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -121,17 +122,19 @@ def _init_worker(threads: int) -> None:
 
 
 def _run_job(job: tuple, traffic: float, checkpoint: str | None, max_steps: int | None,
-             cd_options: dict | None = None) -> dict:
+             cd_options: dict | None = None, planner_overrides: tuple[str, ...] = ()) -> dict:
     from closed_loop.planners import make_planner
-    from closed_loop.run import EpisodeConfig, run_episode
+    from closed_loop.run import MPC_PLANNERS, EpisodeConfig, planner_config_options, run_episode
 
     faults, planner, command, seed = job
-    key = (planner, checkpoint)
+    overrides = tuple(planner_overrides) if planner in MPC_PLANNERS else ()
+    key = (planner, checkpoint, overrides)
     if key not in _PLANNERS:
         kw = dict(cd_options or {}) if planner == "contourdiff" else {}
+        kw.update(planner_config_options(planner, overrides))
         _PLANNERS[key] = make_planner(planner, checkpoint=checkpoint, **kw)
     cfg = EpisodeConfig(command=command, seed=seed, planner=planner, traffic=traffic, faults=faults,
-                        max_steps=max_steps, checkpoint=checkpoint)
+                        max_steps=max_steps, checkpoint=checkpoint, planner_overrides=overrides)
     try:
         return run_episode(cfg, _PLANNERS[key])
     except Exception as e:  # noqa: BLE001 - the harness itself failed: record it, keep going
@@ -406,6 +409,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--k", type=int, default=None, help="contourdiff: corridors per frame (default: the checkpoint's)")
     ap.add_argument("--ddim-steps", type=int, default=None, help="contourdiff: DDIM steps (default: the checkpoint's)")
     ap.add_argument("--templates", action="store_true", help="contourdiff: start sampling from the command templates")
+    ap.add_argument("--planner-set", action="append", default=[], metavar="KEY=VALUE",
+                    help="the MPC planners (contourdiff, oracle, lane): a corridor_planner.PlannerConfig field by "
+                         "dotted name, e.g. selector.stop_quantile=0.2 (repeatable; recorded in the config)")
     ap.add_argument("--torch-threads", type=int, default=1,
                     help="torch threads per worker (default 1; 0: torch's default)")
     ap.add_argument("--no-plots", action="store_true")
@@ -432,6 +438,11 @@ def main(argv: list[str] | None = None) -> int:
         from closed_loop.run import contourdiff_options
 
         cd_options = contourdiff_options("contourdiff", args.k, args.ddim_steps, args.templates)
+        overrides = tuple(args.planner_set)
+        if overrides:
+            from closed_loop.run import planner_config_options
+
+            planner_config_options("contourdiff", overrides)  # a bad KEY=VALUE fails here, not in a worker
         if "contourdiff" in planners:
             from closed_loop.planners import check_checkpoint
 
@@ -450,7 +461,7 @@ def main(argv: list[str] | None = None) -> int:
     config = {"command_line": cmdline, "planners": planners, "commands": commands, "seeds": seeds,
               "seeds_spec": args.seeds, "fault_settings": settings, "traffic": args.traffic,
               "workers": args.workers, "torch_threads": args.torch_threads, "shard": f"{shard[0]}/{shard[1]}", "checkpoint": ckpt,
-              "max_steps": args.max_steps, "contourdiff_options": cd_options, "episodes_in_shard": len(jobs), "machine": _machine(),
+              "max_steps": args.max_steps, "contourdiff_options": cd_options, "planner_overrides": list(overrides), "episodes_in_shard": len(jobs), "machine": _machine(),
               "versions": {"highway_env": getattr(highway_env, "__version__", "unknown"), "numpy": np.__version__},
               "policy_hz": 10, "simulation_hz": 20}
     t0 = time.perf_counter()
@@ -459,7 +470,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.workers == 1:
         _init_worker(args.torch_threads)
         for job in jobs:
-            records.append(_run_job(job, args.traffic, ckpt, args.max_steps, cd_options))
+            records.append(_run_job(job, args.traffic, ckpt, args.max_steps, cd_options, overrides))
             bar.set_postfix_str(f"{job[1]} {job[2]} {records[-1].get('outcome', 'error')}")
             bar.update(1)
     else:
@@ -467,7 +478,7 @@ def main(argv: list[str] | None = None) -> int:
 
         with ProcessPoolExecutor(max_workers=args.workers, mp_context=mp.get_context("spawn"),
                                  initializer=_init_worker, initargs=(args.torch_threads,)) as ex:
-            futs = {ex.submit(_run_job, job, args.traffic, ckpt, args.max_steps, cd_options): job for job in jobs}
+            futs = {ex.submit(_run_job, job, args.traffic, ckpt, args.max_steps, cd_options, overrides): job for job in jobs}
             for fut in as_completed(futs):
                 records.append(fut.result())
                 bar.update(1)

@@ -56,6 +56,7 @@ class EpisodeConfig:
     scenario: str | None = None  # None: scenario_for_command(command, seed)
     checkpoint: str | None = None  # contourdiff only; None: the shipped default
     fallback_decel: float = 4.0  # m/s^2 of the safe braking action
+    planner_overrides: tuple[str, ...] = ()  # MPC planners: PlannerConfig.with_overrides(["KEY=VALUE", ...])
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -78,6 +79,22 @@ def contourdiff_options(planner: str, k: int | None, steps: int | None, template
     if steps is not None and steps < 1:
         raise ValueError(f"--ddim-steps must be >= 1, got {steps}")
     return {"k": k, "steps": steps, "templates": True if templates else None}
+
+
+MPC_PLANNERS = ("contourdiff", "oracle", "lane")
+
+
+def planner_config_options(planner: str, overrides) -> dict:
+    """{"planner_config": PlannerConfig with the overrides} for the MPC planners ({} without
+    overrides); the expert takes none (ValueError)."""
+    overrides = list(overrides or ())
+    if not overrides:
+        return {}
+    if planner not in MPC_PLANNERS:
+        raise ValueError(f"--planner-set applies to the MPC planners ({', '.join(MPC_PLANNERS)}), not {planner!r}")
+    from corridor_planner import PlannerConfig
+
+    return {"planner_config": PlannerConfig().with_overrides(overrides)}
 
 
 def reason_key(reason: str) -> str:
@@ -132,7 +149,8 @@ def run_episode(cfg: EpisodeConfig, planner: Planner | None = None, video: str |
     sc = get_scenario(cfg.scenario) if cfg.scenario else scenario_for_command(command, cfg.seed)
     faults = FaultInjector(parse_faults(cfg.faults), cfg.seed)
     if planner is None:
-        planner = make_planner(cfg.planner, checkpoint=cfg.checkpoint, fallback_decel=cfg.fallback_decel)
+        planner = make_planner(cfg.planner, checkpoint=cfg.checkpoint, fallback_decel=cfg.fallback_decel,
+                               **planner_config_options(cfg.planner, cfg.planner_overrides))
     planner.deadline_ms = faults.deadline_ms
     planner.force_failure = faults.force_failure if faults.config.solver else None
     limit = int(min(cfg.max_steps, sc.max_steps) if cfg.max_steps else sc.max_steps)
@@ -360,6 +378,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--k", type=int, default=None, help="contourdiff: corridors sampled per frame (default: the checkpoint's)")
     ap.add_argument("--ddim-steps", type=int, default=None, help="contourdiff: DDIM steps (default: the checkpoint's)")
     ap.add_argument("--templates", action="store_true", help="contourdiff: start sampling from the command templates")
+    ap.add_argument("--planner-set", action="append", default=[], metavar="KEY=VALUE",
+                    help="MPC planners: a corridor_planner.PlannerConfig field by dotted name, e.g. "
+                         "selector.stop_quantile=0.2 or mpc.iter_budget_warm=200 (repeatable)")
     ap.add_argument("--torch-threads", type=int, default=1,
                     help="torch intra-op threads for the model (default 1: on a small shared CPU more threads "
                          "spin against each other; 0 leaves torch's default)")
@@ -374,9 +395,10 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError(f"scenario {args.scenario!r} does not serve {command!r}")
         cfg = EpisodeConfig(command=command, seed=args.seed, planner=args.planner, traffic=args.traffic,
                             faults=faults, max_steps=args.max_steps, scenario=args.scenario,
-                            checkpoint=args.checkpoint)
+                            checkpoint=args.checkpoint, planner_overrides=tuple(args.planner_set))
         planner = make_planner(cfg.planner, checkpoint=cfg.checkpoint, fallback_decel=cfg.fallback_decel,
-                               **contourdiff_options(cfg.planner, args.k, args.ddim_steps, args.templates))
+                               **contourdiff_options(cfg.planner, args.k, args.ddim_steps, args.templates),
+                               **planner_config_options(cfg.planner, cfg.planner_overrides))
     except CheckpointMissing as e:
         print(f"run: error: {e}", file=sys.stderr)
         return 2

@@ -21,6 +21,8 @@ or a failed solve: the Plan's status says what happened (a braking trajectory wh
 """
 from __future__ import annotations
 
+import dataclasses
+import json
 import math
 import time
 from dataclasses import asdict, dataclass, field, replace
@@ -72,6 +74,80 @@ class PlannerConfig:
         d = asdict(self)
         d["mpc"] = self.mpc.to_dict()
         return d
+
+    def with_overrides(self, overrides) -> "PlannerConfig":
+        """A copy with fields replaced by dotted name: {"selector.stop_quantile": 0.2,
+        "mpc.iter_budget_warm": 200, "repair_px": 1.0}, or ["KEY=VALUE", ...] as given on a command
+        line (values parsed as JSON literals: numbers, true/false, null, lists for tuples). Unknown
+        names, nested configs replaced by a scalar and values of the wrong type raise ValueError."""
+        return _with_overrides(self, parse_overrides(overrides), "")
+
+
+def parse_overrides(overrides) -> dict:
+    """["a.b=1", ...] or {"a.b": 1} -> {"a.b": 1} (JSON-literal values; a bare word stays a string)."""
+    if overrides is None:
+        return {}
+    if isinstance(overrides, dict):
+        return dict(overrides)
+    out = {}
+    for item in overrides:
+        if not isinstance(item, str) or "=" not in item:
+            raise ValueError(f"planner override {item!r}: expected KEY=VALUE (e.g. selector.stop_quantile=0.2)")
+        key, raw = item.split("=", 1)
+        try:
+            value = json.loads(raw)
+        except json.JSONDecodeError:
+            value = raw
+        out[key.strip()] = value
+    return out
+
+
+def _coerce(name: str, old, value):
+    if dataclasses.is_dataclass(old):
+        raise ValueError(f"planner override {name!r}: {name} is a group of settings; set its fields ({name}.<field>)")
+    if isinstance(old, bool) or isinstance(value, bool):
+        if isinstance(old, bool) and isinstance(value, bool):
+            return value
+        if old is None and isinstance(value, bool):
+            return value
+        raise ValueError(f"planner override {name!r}: expected {type(old).__name__}, got {value!r}")
+    if isinstance(old, (int, float)):
+        if not isinstance(value, (int, float)) or not math.isfinite(float(value)):
+            raise ValueError(f"planner override {name!r}: expected a finite number, got {value!r}")
+        if isinstance(old, float):
+            return float(value)
+        if not float(value).is_integer():
+            raise ValueError(f"planner override {name!r}: expected an integer, got {value!r}")
+        return int(value)
+    if isinstance(old, tuple):
+        if not isinstance(value, (list, tuple)):
+            raise ValueError(f"planner override {name!r}: expected a list, got {value!r}")
+        return tuple(tuple(v) if isinstance(v, list) else v for v in value)
+    if old is None or isinstance(old, str):
+        if value is not None and not isinstance(value, (str, int, float)):
+            raise ValueError(f"planner override {name!r}: unsupported value {value!r}")
+        return float(value) if isinstance(value, int) and old is None else value
+    return value
+
+
+def _with_overrides(cfg, overrides: dict, prefix: str):
+    fields = {f.name for f in dataclasses.fields(cfg)}
+    groups: dict[str, dict] = {}
+    direct = {}
+    for key, value in overrides.items():
+        head, _, rest = key.partition(".")
+        full = prefix + head
+        if head not in fields:
+            raise ValueError(f"unknown planner setting {full!r}; {type(cfg).__name__} has: {', '.join(sorted(fields))}")
+        if rest:
+            if not dataclasses.is_dataclass(getattr(cfg, head)):
+                raise ValueError(f"unknown planner setting {prefix + key!r}: {full} is not a group of settings")
+            groups.setdefault(head, {})[rest] = value
+        else:
+            direct[head] = _coerce(full, getattr(cfg, head), value)
+    for head, sub in groups.items():
+        direct[head] = _with_overrides(getattr(cfg, head), sub, prefix + head + ".")
+    return replace(cfg, **direct)
 
 
 @dataclass

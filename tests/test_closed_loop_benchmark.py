@@ -91,3 +91,39 @@ def test_shards_merge_to_the_full_run(tmp_path):
         assert merged[k] == full[k]
     recs, cfg = merge([str(tmp_path / "s0.json"), str(tmp_path / "s1.json")])
     assert len(recs) == 3 and cfg["merged_from"]
+
+
+def test_planner_settings_from_the_command_line(tmp_path):
+    """--planner-set KEY=VALUE reaches the MPC planners' PlannerConfig and the saved config: a
+    selector that accepts no corridor shorter than 1 km makes the oracle fall back (brake) every
+    step; a bad key is a clear error before anything runs."""
+    common = ["--commands", "go_straight", "--seeds", "0", "--planners", "oracle", "--max-steps", "5",
+              "--no-plots", "--quiet", "--torch-threads", "0"]
+    assert main(common + ["--json", str(tmp_path / "base.json")]) == 0
+    assert main(common + ["--json", str(tmp_path / "set.json"),
+                          "--planner-set", "selector.min_usable_length_m=1000"]) == 0
+    base = json.loads((tmp_path / "base.json").read_text())
+    got = json.loads((tmp_path / "set.json").read_text())
+    assert got["config"]["planner_overrides"] == ["selector.min_usable_length_m=1000"]
+    assert got["episodes"][0]["config"]["planner_overrides"] == ["selector.min_usable_length_m=1000"]
+    assert base["episodes"][0]["fallbacks"] == 0
+    assert got["episodes"][0]["fallbacks"] == got["episodes"][0]["steps"] == 5
+    assert main(common + ["--json", str(tmp_path / "bad.json"), "--planner-set", "selector.nope=1"]) == 2
+    assert not (tmp_path / "bad.json").exists()
+
+
+def test_planner_config_overrides():
+    from corridor_planner import PlannerConfig
+
+    c = PlannerConfig().with_overrides(["selector.stop_quantile=0.2", "repair_px=1", "mpc.iter_budget_warm=250",
+                                        "mpc.rescue_without_trust=false"])
+    assert (c.selector.stop_quantile, c.repair_px, c.mpc.iter_budget_warm, c.mpc.rescue_without_trust) == \
+        (0.2, 1.0, 250, False)
+    assert isinstance(c.repair_px, float) and PlannerConfig().selector.stop_quantile is None
+    assert PlannerConfig().with_overrides({"mpc.horizon": 30}).mpc.horizon == 30
+    for bad, msg in ((["selector.nope=1"], "unknown planner setting 'selector.nope'"),
+                     (["mpc=3"], "group of settings"), (["mpc.horizon=2.5"], "integer"),
+                     (["mpc.rescue_without_trust=3"], "expected bool"), (["k"], "KEY=VALUE"),
+                     (["repair_px=abc"], "finite number")):
+        with pytest.raises(ValueError, match=msg):
+            PlannerConfig().with_overrides(bad)
