@@ -15,7 +15,7 @@ setup: $(STAMP)
 
 # the closed-loop demo: ContourDiff (shipped checkpoint) + MPC drives a left turn in highway-env
 demo: $(STAMP)
-	$(BIN)/python -m closed_loop.run --command turn_left --seed 9000 --video out/demo_turn_left.mp4 --json out/demo_turn_left.json
+	$(BIN)/python -m closed_loop.run --command turn_left --seed 9001 --video out/demo_turn_left.mp4 --json out/demo_turn_left.json
 	@echo "video: out/demo_turn_left.mp4, summary: out/demo_turn_left.json"
 
 # a small expert data collection with the paper's labels, and a picture of them

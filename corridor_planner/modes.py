@@ -39,8 +39,9 @@ class SelectorConfig:
     # chosen corridor's usable length (its stop line for the MPC) is capped at this quantile of
     # the usable lengths of the candidates that follow the same path (mean centre-line distance
     # < consensus_similar_m over their common first metres; candidates too short to compare, an
-    # obstacle just ahead, always count). None: no cap (the chosen corridor's own far end).
-    stop_quantile: float | None = None
+    # obstacle just ahead, always count). None: no cap (the chosen corridor's own far end). 0.2 of
+    # 6 samples: the 2nd shortest, so two samples that stop are enough to stop the car
+    stop_quantile: float | None = 0.2
     consensus_similar_m: float = 1.5
     consensus_min_compare_m: float = 3.0  # shorter candidates (an obstacle right ahead) always agree
 

@@ -102,7 +102,11 @@ def parse_overrides(overrides) -> dict:
     return out
 
 
-def _coerce(name: str, old, value):
+def _coerce(name: str, old, value, optional: bool = False):
+    if value is None:
+        if optional or old is None:
+            return None
+        raise ValueError(f"planner override {name!r}: {name} cannot be null")
     if dataclasses.is_dataclass(old):
         raise ValueError(f"planner override {name!r}: {name} is a group of settings; set its fields ({name}.<field>)")
     if isinstance(old, bool) or isinstance(value, bool):
@@ -131,7 +135,8 @@ def _coerce(name: str, old, value):
 
 
 def _with_overrides(cfg, overrides: dict, prefix: str):
-    fields = {f.name for f in dataclasses.fields(cfg)}
+    types = {f.name: str(f.type) for f in dataclasses.fields(cfg)}
+    fields = set(types)
     groups: dict[str, dict] = {}
     direct = {}
     for key, value in overrides.items():
@@ -144,7 +149,7 @@ def _with_overrides(cfg, overrides: dict, prefix: str):
                 raise ValueError(f"unknown planner setting {prefix + key!r}: {full} is not a group of settings")
             groups.setdefault(head, {})[rest] = value
         else:
-            direct[head] = _coerce(full, getattr(cfg, head), value)
+            direct[head] = _coerce(full, getattr(cfg, head), value, optional="None" in types[head])
     for head, sub in groups.items():
         direct[head] = _with_overrides(getattr(cfg, head), sub, prefix + head + ".")
     return replace(cfg, **direct)

@@ -119,11 +119,12 @@ def test_planner_config_overrides():
                                         "mpc.rescue_without_trust=false"])
     assert (c.selector.stop_quantile, c.repair_px, c.mpc.iter_budget_warm, c.mpc.rescue_without_trust) == \
         (0.2, 1.0, 250, False)
-    assert isinstance(c.repair_px, float) and PlannerConfig().selector.stop_quantile is None
+    assert isinstance(c.repair_px, float) and PlannerConfig().selector.stop_quantile == 0.2
     assert PlannerConfig().with_overrides({"mpc.horizon": 30}).mpc.horizon == 30
+    assert PlannerConfig().with_overrides(["selector.stop_quantile=null"]).selector.stop_quantile is None
     for bad, msg in ((["selector.nope=1"], "unknown planner setting 'selector.nope'"),
                      (["mpc=3"], "group of settings"), (["mpc.horizon=2.5"], "integer"),
                      (["mpc.rescue_without_trust=3"], "expected bool"), (["k"], "KEY=VALUE"),
-                     (["repair_px=abc"], "finite number")):
+                     (["repair_px=abc"], "finite number"), (["mpc.horizon=null"], "cannot be null")):
         with pytest.raises(ValueError, match=msg):
             PlannerConfig().with_overrides(bad)

@@ -115,7 +115,7 @@ def test_consensus_stop_line_caps_the_chosen_corridor():
 
     lengths = [40.0, 38.0, 36.0, 12.0, 12.5, 35.0]
     cands = _views([straight(L) for L in lengths])
-    own = ModeSelector().select(cands, "go_straight")  # the default: no cap, the longest wins
+    own = ModeSelector(SelectorConfig(stop_quantile=None)).select(cands, "go_straight")  # no cap: the longest wins
     assert own.index == 0 and own.stop_cap_m is None
     assert own.corridor.usable_length == pytest.approx(cands[0].corridor.usable_length)
     sel = ModeSelector(SelectorConfig(stop_quantile=0.2)).select(cands, "go_straight")
