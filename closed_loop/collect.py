@@ -322,15 +322,20 @@ def run_episodes(run_fn, episodes: int, cfg, out: Path, workers: int, progress: 
     bar.close()
 
 
-def collect(out_dir: str | os.PathLike, episodes: int, cfg: CollectConfig, workers: int = 1,
-            progress: bool = True) -> dict:
-    """Collect `episodes` episodes into out_dir (resuming), write and return the manifest."""
+def check_run_args(episodes: int, workers: int, commands) -> None:
+    """ValueError naming the bad argument of a collection run (shared by collect and dagger)."""
     if episodes <= 0:
         raise ValueError(f"--episodes must be a positive number, got {episodes}")
     if workers <= 0:
         raise ValueError(f"--workers must be >= 1, got {workers}")
-    for c in cfg.commands:
+    for c in commands:
         command_id(c)
+
+
+def collect(out_dir: str | os.PathLike, episodes: int, cfg: CollectConfig, workers: int = 1,
+            progress: bool = True) -> dict:
+    """Collect `episodes` episodes into out_dir (resuming), write and return the manifest."""
+    check_run_args(episodes, workers, cfg.commands)
     out = prepare_output(out_dir, "collect_config.json", cfg.to_dict())
     run_episodes(run_episode, episodes, cfg, out, workers, progress, "collect")
     manifest = build_manifest(out, cfg, episodes)

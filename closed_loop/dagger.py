@@ -42,11 +42,10 @@ from pathlib import Path
 
 import numpy as np
 
-from perception.commands import command_id
 from perception.data import MANIFEST, atomic_write_json
 
-from closed_loop.collect import (CollectConfig, build_manifest, episode_job, lane_change_delay, parse_commands,
-                                 prepare_output, run_episodes, write_labelled_episode)
+from closed_loop.collect import (CollectConfig, build_manifest, check_run_args, episode_job, lane_change_delay,
+                                 parse_commands, prepare_output, run_episodes, write_labelled_episode)
 from closed_loop.frames import vehicle_world_pose
 from closed_loop.front_camera import FrontCamera
 
@@ -213,14 +212,9 @@ def run_episode(index: int, cfg: DaggerConfig, out_dir: str) -> dict:
 def dagger(out_dir: str | os.PathLike, episodes: int, cfg: DaggerConfig, workers: int = 1,
            progress: bool = True) -> dict:
     """Collect `episodes` DAgger episodes into out_dir (resuming); write and return the manifest."""
-    if episodes <= 0:
-        raise ValueError(f"--episodes must be a positive number, got {episodes}")
-    if workers <= 0:
-        raise ValueError(f"--workers must be >= 1, got {workers}")
+    check_run_args(episodes, workers, cfg.collect.commands)
     if not 0.0 <= cfg.beta <= 1.0:
         raise ValueError(f"--beta must lie in [0, 1], got {cfg.beta}")
-    for c in cfg.collect.commands:
-        command_id(c)
     from closed_loop.planners import check_checkpoint
 
     cfg = replace(cfg, checkpoint=str(check_checkpoint(cfg.checkpoint)))

@@ -216,4 +216,4 @@ class ModeSelector:
 def capped(cor, length_m: float):
     """The corridor with its usable length (the MPC's stop line) capped at length_m (m); the
     polygon and the centre line are unchanged."""
-    return replace(cor, usable_length=float(min(cor.usable_length, max(0.0, length_m))), _edges=cor._edges)
+    return replace(cor, usable_length=float(min(cor.usable_length, max(0.0, length_m))))

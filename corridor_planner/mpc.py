@@ -1471,27 +1471,28 @@ class MPC:
         try:
             if not corridor.ok:
                 return self._brake(x0, u_prev, corridor, f"corridor_{corridor.reason}", t0)
-            res = self._solve(corridor, x0, float(target_speed), u_prev, guess, iterations, hard, t0)
-            if res is None and hard > 0:
-                res = self._solve(corridor, x0, float(target_speed), u_prev, guess, iterations, 0, t0)
+            # attempts in order: as asked; soft; (OSQP) soft without the trust region. When all
+            # fail, the last trust-region attempt's status is reported
+            attempts = [(hard, iterations, True)] + ([(0, iterations, True)] if hard > 0 else [])
+            if self.backend == "osqp" and cfg.rescue_without_trust and cfg.trust_a > 0:
+                attempts.append((0, cfg.rescue_sqp_iters if iterations is None else iterations, False))
+            res, fail = None, None
+            for k, (h, its, trust) in enumerate(attempts):
+                if not trust:
+                    self.impl.reset_warm_start()
+                res = self._solve(corridor, x0, float(target_speed), u_prev, guess, its, h, t0, trust_region=trust)
                 if res is not None:
-                    if res.status == "ok":
-                        res.status = "ok_soft"
-                    res.info["hard_relaxed"] = True
-            if (res is None and self.backend == "osqp" and cfg.rescue_without_trust and cfg.trust_a > 0):
-                fail = self._fail_status
-                self.impl.reset_warm_start()
-                res = self._solve(corridor, x0, float(target_speed), u_prev, guess, cfg.rescue_sqp_iters if iterations is None else iterations, 0, t0, trust_region=False)
-                if res is not None:
-                    if res.status == "ok":
-                        res.status = "ok_soft"
-                    res.info["hard_relaxed"] = True
-                    res.info["trust_relaxed"] = True
-                else:
-                    self._fail_status = fail
+                    if k > 0:
+                        if res.status == "ok":
+                            res.status = "ok_soft"
+                        res.info["hard_relaxed"] = True
+                    res.info["trust_relaxed"] = not trust
+                    break
+                if trust:
+                    fail = self._fail_status
             if res is None:
+                self._fail_status = fail
                 return self._brake(x0, u_prev, corridor, f"infeasible:{self._fail_status}", t0, guess)
-            res.info.setdefault("trust_relaxed", False)
             return res
         except Exception as e:  # never raise to the caller
             return self._brake(x0, u_prev, corridor, f"error:{type(e).__name__}:{e}", t0)

@@ -103,6 +103,10 @@ def parse_overrides(overrides) -> dict:
 
 
 def _coerce(name: str, old, value, optional: bool = False):
+    """value checked against the field's current value `old` (its type) -> the value to set."""
+    def bad(what):
+        return ValueError(f"planner override {name!r}: expected {what}, got {value!r}")
+
     if value is None:
         if optional or old is None:
             return None
@@ -110,28 +114,24 @@ def _coerce(name: str, old, value, optional: bool = False):
     if dataclasses.is_dataclass(old):
         raise ValueError(f"planner override {name!r}: {name} is a group of settings; set its fields ({name}.<field>)")
     if isinstance(old, bool) or isinstance(value, bool):
-        if isinstance(old, bool) and isinstance(value, bool):
+        if isinstance(old, bool | None) and isinstance(value, bool):
             return value
-        if old is None and isinstance(value, bool):
-            return value
-        raise ValueError(f"planner override {name!r}: expected {type(old).__name__}, got {value!r}")
+        raise bad(type(old).__name__)
     if isinstance(old, (int, float)):
         if not isinstance(value, (int, float)) or not math.isfinite(float(value)):
-            raise ValueError(f"planner override {name!r}: expected a finite number, got {value!r}")
+            raise bad("a finite number")
         if isinstance(old, float):
             return float(value)
         if not float(value).is_integer():
-            raise ValueError(f"planner override {name!r}: expected an integer, got {value!r}")
+            raise bad("an integer")
         return int(value)
     if isinstance(old, tuple):
         if not isinstance(value, (list, tuple)):
-            raise ValueError(f"planner override {name!r}: expected a list, got {value!r}")
+            raise bad("a list")
         return tuple(tuple(v) if isinstance(v, list) else v for v in value)
-    if old is None or isinstance(old, str):
-        if value is not None and not isinstance(value, (str, int, float)):
-            raise ValueError(f"planner override {name!r}: unsupported value {value!r}")
-        return float(value) if isinstance(value, int) and old is None else value
-    return value
+    if not isinstance(value, (str, int, float)):
+        raise bad("a string or a number")
+    return float(value) if old is None and isinstance(value, int) else value
 
 
 def _with_overrides(cfg, overrides: dict, prefix: str):
