@@ -24,7 +24,10 @@ corridor polygon with shapely (deeper than 1 cm): `footprint_violations` (all pl
 `footprint_violations_excluding_overrun`, `overruns`; each violating frame is listed with the
 depth by which the expert's own logged future footprint leaves the same polygon
 (`expert_depth_m`: the corridor is narrower than the path the label was made of where > 0), and
-`footprint_violations_where_expert_fits` counts the violations in corridors that hold the expert.
+`footprint_violations_where_expert_fits` counts the violations in corridors that hold the expert;
+`reference_depth_m` is how far the reference (CasADi/ipopt, cold start) leaves the same corridor from
+the same state, and `footprint_violations_where_reference_fits` counts the violations in frames where
+the reference stays inside (those a planner could have avoided).
 Solve times: wall clock (perf_counter) and CPU time (thread_time) of MPC.solve (geometry,
 linearisation, OSQP matrix updates, solve, rollout, footprint verification), warm-started solves;
 `osqp_solver_*`: the part of each solve inside OSQP itself (updates, warm start, ADMM).
@@ -100,6 +103,14 @@ def expert_depth(ep, t: int, cor, horizon_s: float) -> float:
     return float(footprint_violation(F, cor.polygon).max())
 
 
+def reference_depth(cor, v: float, target: float, u_prev: np.ndarray, cfg: MPCConfig) -> float:
+    """How far (m) the reference, CasADi/ipopt on the nonlinear problem from a cold start, leaves
+    the same corridor from the same state (0 where a plan inside exists and it finds one)."""
+    res = MPC(cfg, "casadi").solve(cor, v, target, u_prev=u_prev)
+    d = res.footprint_depth
+    return float(np.max(d)) if d is not None and len(d) else float("nan")
+
+
 def logged_control(ep, t: int) -> np.ndarray:
     """The logged action of frame t as an ISO control (a m/s^2, delta rad, left +)."""
     a, st = (float(x) for x in ep["action"][t])
@@ -173,7 +184,8 @@ def run_mpc(eps, backend: str, mode: str, max_solves: int, cfg: MPCConfig):
                 bad.append({"episode": ep["name"], "frame": int(t), "status": res.status, "depth_m": round(float(depth.max()), 4),
                             "first_stage": int(np.argmax(depth > VIOLATION_TOL_M)), "speed": round(v, 2),
                             "overrun": bool(res.info.get("overrun")),
-                            "expert_depth_m": round(expert_depth(ep, t, cor, cfg.horizon * cfg.dt), 4)})
+                            "expert_depth_m": round(expert_depth(ep, t, cor, cfg.horizon * cfg.dt), 4),
+                            "reference_depth_m": round(reference_depth(cor, v, max(v_rec, 5.0), u_prev, cfg), 4)})
             lateral.append(lat)
             any_depth.append(float(depth.max()))
             overrun_flags.append(bool(res.info.get("overrun")))
@@ -207,6 +219,10 @@ def run_mpc(eps, backend: str, mode: str, max_solves: int, cfg: MPCConfig):
         # footprint: those are the planner's; the others' corridors are narrower than the car's path
         "footprint_violations_where_expert_fits": int(sum(1 for b in bad if not b["overrun"]
                                                           and b["expert_depth_m"] <= VIOLATION_TOL_M)),
+        # ... and in frames where the reference (CasADi, cold) plans inside the same corridor from
+        # the same state: those a planner could have held
+        "footprint_violations_where_reference_fits": int(sum(1 for b in bad if not b["overrun"]
+                                                              and b["reference_depth_m"] <= VIOLATION_TOL_M)),
         "violating_frames": [b for b in bad if not b["overrun"]][:50],
     }
 
@@ -338,6 +354,7 @@ def main(argv=None):
         "footprint_violations_excluding_overrun": osqp_closed["footprint_violations_excluding_overrun"],
         "overruns": osqp_closed["overruns"],
         "footprint_violations_where_expert_fits": osqp_closed["footprint_violations_where_expert_fits"],
+        "footprint_violations_where_reference_fits": osqp_closed["footprint_violations_where_reference_fits"],
         "footprint_lateral_max_depth_m": osqp_closed["footprint_lateral_max_depth_m"],
         "speed_capped_frames": osqp_closed["speed_capped_frames"],
         "recorded_speed_footprint_violations": osqp_rec["footprint_violations"],

@@ -112,12 +112,24 @@ class MPCConfig:
     # rescued plan's footprint is verified like every other (info["trust_relaxed"])
     rescue_without_trust: bool = True
     rescue_sqp_iters: int = 1  # SQP iterations of the rescue solve (within the warm budget)
+    # the rescue's linearisation point: "centre_line" (the cold start's: along the corridor's centre
+    # line at a speed it admits) or "shifted" (the warm start that failed). A warm start that brakes
+    # hard is a poor point to linearise around once its trust region is gone (one SQP iteration
+    # from it left a footprint 0.26 m outside where the centre-line start stays inside)
+    rescue_guess: str = "centre_line"
     # OSQP
     eps_abs: float = 1e-3
     eps_rel: float = 1e-3
     max_iter: int = 200  # real-time: the iterate at max_iter is used and verified
     polish: bool = False
     osqp_rho: float = 0.1
+    # OSQP >= 1.0 also stops only once the duality gap is small (check_dualgap). Warm-started
+    # (real-time, budgeted) solves stop on the primal and dual residuals alone, as OSQP < 1.0 did:
+    # about half the ADMM iterations at the median on recorded QPs (80 -> 35), and every solution's
+    # footprint is verified after the solve anyway. Cold starts keep the check (their first control
+    # otherwise differs from CasADi's by up to 0.75 m/s^2 on a left turn)
+    osqp_check_dualgap: bool = True
+    osqp_check_dualgap_warm: bool = False
     warm_duals: bool = True
     cost_scale: float = 1e-3  # the QP's objective is multiplied by this (OSQP's dual tolerance is absolute)
     max_iter_retries: int = 1  # a QP not converged at max_iter continues this many times more
@@ -127,7 +139,7 @@ class MPCConfig:
     # max_iter retry or verification re-solve only runs with the iterations left, and not at all
     # when fewer than budget_min_qp_iters are left (then the footprint check and the braking
     # fallback decide, as for any other iterate). 0: no budget. Cold starts are not budgeted.
-    iter_budget_warm: int = 300
+    iter_budget_warm: int = 250
     budget_min_qp_iters: int = 25
     budget_safety_iters: int = 100  # the one re-solve beyond the budget when the footprint leaves early
     # CasADi
@@ -345,8 +357,11 @@ def to_highway_env_action(a: float, delta: float, acceleration_range=(-5.0, 5.0)
 def footprint_corners(states: np.ndarray, length: float = EGO_LENGTH, width: float = EGO_WIDTH) -> np.ndarray:
     """states (K, >=3) x, y, yaw -> (K, 4, 2) rectangle corners (rear-right, front-right,
     front-left, rear-left), same frame."""
-    from perception.geometry import box_corners
-    return box_corners(np.asarray(states)[:, :3], length, width)
+    X = np.asarray(states, dtype=np.float64)
+    c, s = np.cos(X[:, 2])[:, None], np.sin(X[:, 2])[:, None]
+    lx = np.array([-0.5, 0.5, 0.5, -0.5]) * length
+    ly = np.array([-0.5, -0.5, 0.5, 0.5]) * width
+    return np.stack([X[:, 0, None] + c * lx - s * ly, X[:, 1, None] + s * lx + c * ly], -1)
 
 
 def footprint_violation(states: np.ndarray, polygon, length: float = EGO_LENGTH,
@@ -511,14 +526,19 @@ def stage_data(cor: Corridor, X: np.ndarray, cfg: MPCConfig, target_speed: float
         s_q = s_q.reshape(T, 1 + nB)
         s_c, s_b = s_q[:, 0], s_q[:, 1:]
     else:
-        # the guess's own path length from the ego (the centre line starts at the ego)
-        seg = np.hypot(np.diff(X[:, 0]), np.diff(X[:, 1]))
-        s_c, _ = cor.project_local(Xs[:, :2], np.cumsum(seg))
-        fc = cor.interp_fields(s_c)
-        tcx, tcy = np.cos(fc[:, 2]), np.sin(fc[:, 2])
-        est_b = s_c[:, None] + (bx - fc[:, 0, None]) * tcx[:, None] + (by - fc[:, 1, None]) * tcy[:, None]
-        s_b, _ = cor.project_local(np.stack([bx.ravel(), by.ravel()], 1), est_b[:, :nB].ravel())
-        s_b = s_b.reshape(T, nB)
+        # the guess's own path length from the ego (the centre line starts at the ego) for the
+        # centre, that plus each body point's offset along the car for the body points; all in
+        # one local projection
+        s_est = np.cumsum(np.hypot(np.diff(X[:, 0]), np.diff(X[:, 1])))
+        q = np.empty((T, 1 + nB, 2))
+        q[:, 0] = Xs[:, :2]
+        q[:, 1:, 0], q[:, 1:, 1] = bx, by
+        est = np.empty((T, 1 + nB))
+        est[:, 0] = s_est
+        est[:, 1:] = s_est[:, None] + B[None, :, 0]
+        s_q, _ = cor.project_local(q.reshape(-1, 2), est.ravel())
+        s_q = s_q.reshape(T, 1 + nB)
+        s_c, s_b = s_q[:, 0], s_q[:, 1:]
     if f_is_c:
         s_b = np.concatenate([s_b, np.repeat(s_c[:, None], nF, 1)], 1)
         bx = np.concatenate([bx, np.repeat(Xs[:, 0, None], nF, 1)], 1)
@@ -1049,19 +1069,23 @@ def initial_guess(x0: np.ndarray, cor: Corridor, cfg: MPCConfig, target_speed: f
     v = float(x0[3])
     if stop is None:
         stop = stop_line(cor, float(x0[3]), 0.0, cfg)
+    # the speed profile (scalar maths), then the geometry at all its arc lengths at once
+    s_k, acc = np.empty(T), np.empty(T)
     for k in range(T):
         room = max(0.0, stop.s_front - cfg.length_m / 2 - s)
         vc = min(target_speed, math.sqrt(2 * stop.a_cap * room))
-        a = float(np.clip((vc - v) / dt, cfg.a_min, cfg.a_max))
+        a = min(max((vc - v) / dt, cfg.a_min), cfg.a_max)
         vn = max(0.0, v + a * dt)
         s += 0.5 * (v + vn) * dt
         v = vn
-        g = cor.interp(np.array([s]))
-        kap = float(g["curvature"][0])
-        U[k] = (a, float(steer_for_curvature(kap, cfg.wheelbase_m, cfg.delta_max)))
-        X[k + 1, :2] = g["centre"][0]
-        X[k + 1, 2] = float(g["heading"][0] - slip_for_curvature(kap, cfg.wheelbase_m, cfg.delta_max))
+        s_k[k], acc[k] = s, a
         X[k + 1, 3] = v
+    f = cor.interp_fields(s_k)  # centre x, y, heading, curvature, lo, hi
+    kap = f[:, 3]
+    U[:, 0] = acc
+    U[:, 1] = steer_for_curvature(kap, cfg.wheelbase_m, cfg.delta_max)
+    X[1:, :2] = f[:, :2]
+    X[1:, 2] = f[:, 2] - slip_for_curvature(kap, cfg.wheelbase_m, cfg.delta_max)
     return X, U
 
 
@@ -1111,6 +1135,7 @@ class OsqpMPC:
         self.last_qp: QPData | None = None
         self.setups = 0
         self._max_iter_set = cfg.max_iter
+        self._dualgap_set = bool(cfg.osqp_check_dualgap)
         self._y: np.ndarray | None = None
         self.osqp_ms = 0.0  # wall time inside OSQP (setup/update, warm start, solve), summed since creation
 
@@ -1123,7 +1148,8 @@ class OsqpMPC:
     def settings(self) -> dict:
         c = self.cfg
         return dict(eps_abs=c.eps_abs, eps_rel=c.eps_rel, max_iter=c.max_iter, polishing=c.polish, verbose=False,
-                    warm_starting=True, adaptive_rho=True, check_termination=5, rho=c.osqp_rho)
+                    warm_starting=True, adaptive_rho=True, check_termination=5, rho=c.osqp_rho,
+                    check_dualgap=c.osqp_check_dualgap)
 
     def build(self, x0, u_prev, Xbar, Ubar, sd: StageData, hard_stages: int,
               relax: float = 1.0, trust_region: bool = True) -> tuple[QPData, np.ndarray, np.ndarray]:
@@ -1141,18 +1167,25 @@ class OsqpMPC:
         zb = self.qp.pack(Xbar, Ubar)
         return QPData(Px, q, Ax, l, u, zb, J * cs, self.qp), Px, Ax
 
+    def _set_dualgap(self, on: bool) -> None:
+        if bool(on) != self._dualgap_set:
+            self._prob.update_settings(check_dualgap=bool(on))
+            self._dualgap_set = bool(on)
+
     def _set_max_iter(self, n: int) -> None:
         if n != self._max_iter_set:
             self._prob.update_settings(max_iter=n)
             self._max_iter_set = n
 
     def solve_qp(self, x0, u_prev, Xbar, Ubar, sd: StageData, hard_stages: int, z_warm=None,
-                 dual_shift: int = 0, relax: float = 1.0, max_iter: int | None = None, trust_region: bool = True):
+                 dual_shift: int = 0, relax: float = 1.0, max_iter: int | None = None, trust_region: bool = True,
+                 warm: bool = False):
         """One QP at the linearisation (Xbar, Ubar) -> (z (absolute), OSQP result).
 
         z_warm: primal warm start (absolute); dual_shift: stages the previous duals are moved by
         (a new frame: the guess was shifted by that many stages); relax: see build(); max_iter:
-        the ADMM iterations this QP may use in all (its retries included; default: the config's)."""
+        the ADMM iterations this QP may use in all (its retries included; default: the config's);
+        warm: a warm-started (real-time) solve, with its own duality-gap setting."""
         qd, Px, Ax = self.build(x0, u_prev, Xbar, Ubar, sd, hard_stages, relax, trust_region)
         self.last_qp = qd
         t_osqp = time.perf_counter()
@@ -1171,6 +1204,7 @@ class OsqpMPC:
             elif not self.cfg.warm_duals:
                 y = np.zeros(self.qp.m)
             self._prob.warm_start(x=z_warm - qd.z_bar, y=y)
+        self._set_dualgap(self.cfg.osqp_check_dualgap_warm if warm else self.cfg.osqp_check_dualgap)
         cap = self.cfg.max_iter * (1 + self.cfg.max_iter_retries) if max_iter is None else int(max_iter)
         self._set_max_iter(min(self.cfg.max_iter, cap))
         res = self._prob.solve(raise_error=False)
@@ -1385,12 +1419,15 @@ class MPC:
     def __init__(self, cfg: MPCConfig = MPCConfig(), backend: str = "osqp", warm_start: bool = True):
         if backend not in ("osqp", "casadi"):
             raise ValueError(f"unknown MPC backend {backend!r}; expected 'osqp' or 'casadi'")
+        if cfg.rescue_guess not in ("centre_line", "shifted"):
+            raise ValueError(f"unknown MPCConfig.rescue_guess {cfg.rescue_guess!r}; expected 'centre_line' or 'shifted'")
         self.cfg = cfg
         self.backend = backend
         self.warm = warm_start
         self.impl = OsqpMPC(cfg, warm_start) if backend == "osqp" else CasadiMPC(cfg)
         self._prev: tuple[np.ndarray, np.ndarray, np.ndarray | None] | None = None  # X, U, z
         self._fail_status = ""
+        self._fail_soft = False  # the failed QP had no hard corridor rows
         self._qp_gap = 0.0
         self._pending_shift = 0
         self._s_pts: np.ndarray | None = None
@@ -1471,16 +1508,24 @@ class MPC:
         try:
             if not corridor.ok:
                 return self._brake(x0, u_prev, corridor, f"corridor_{corridor.reason}", t0)
-            # attempts in order: as asked; soft; (OSQP) soft without the trust region. When all
-            # fail, the last trust-region attempt's status is reported
+            # attempts in order: as asked; soft (skipped when the first one's hard rows were
+            # relaxed already: the same QP); (OSQP) soft without the trust region, linearised
+            # around cfg.rescue_guess. When all fail, the last trust-region attempt's status is
+            # reported
             attempts = [(hard, iterations, True)] + ([(0, iterations, True)] if hard > 0 else [])
             if self.backend == "osqp" and cfg.rescue_without_trust and cfg.trust_a > 0:
                 attempts.append((0, cfg.rescue_sqp_iters if iterations is None else iterations, False))
-            res, fail = None, None
+            res, fail, failed_soft = None, None, False
             for k, (h, its, trust) in enumerate(attempts):
+                if trust and h == 0 and failed_soft:
+                    continue  # the attempt before was this same QP: its hard rows were relaxed already
                 if not trust:
                     self.impl.reset_warm_start()
-                res = self._solve(corridor, x0, float(target_speed), u_prev, guess, its, h, t0, trust_region=trust)
+                g = guess
+                if not trust and guess is not None and cfg.rescue_guess == "centre_line":
+                    stop = stop_line(corridor, float(x0[3]), float(u_prev[0]), cfg)
+                    g = initial_guess(x0, corridor, cfg, float(target_speed), stop)
+                res = self._solve(corridor, x0, float(target_speed), u_prev, g, its, h, t0, trust_region=trust)
                 if res is not None:
                     if k > 0:
                         if res.status == "ok":
@@ -1490,6 +1535,7 @@ class MPC:
                     break
                 if trust:
                     fail = self._fail_status
+                    failed_soft = self._fail_soft
             if res is None:
                 self._fail_status = fail
                 return self._brake(x0, u_prev, corridor, f"infeasible:{self._fail_status}", t0, guess)
@@ -1647,7 +1693,7 @@ class MPC:
             if first and st.cold:
                 self.impl._y = None  # cold start: no duals to reuse
             z, res = self.impl.solve_qp(st.x0, st.u_prev, st.Xq, st.Uq, sd, hard_k, z_warm, shift, st.rate_relax,
-                                        max_iter=st.qp_iters(), trust_region=st.trust_region)
+                                        max_iter=st.qp_iters(), trust_region=st.trust_region, warm=not st.cold)
             st.status = str(res.info.status)
             st.total_iter += int(res.info.iter)
             st.budget_spent |= bool(st.budget) and st.total_iter >= st.budget
@@ -1660,7 +1706,7 @@ class MPC:
                 usable = bool(np.abs(z).max() < 1e4 and scz.max() < 50.0 and svz.max() < 100.0)
             if not usable or z is None:
                 self.impl.reset_warm_start()
-                self._fail_status = st.status
+                self._fail_status, self._fail_soft = st.status, hard_k == 0
                 return "fail" if (res.info.status_val in (3, 4) or first) else "stop"
             st.obj = (float(res.info.obj_val) + self.impl.last_qp.const) / cfg.cost_scale + self.impl.qp.last_const
         else:
@@ -1668,7 +1714,7 @@ class MPC:
             st.status = str(stats.get("return_status", ""))
             st.total_iter += int(stats.get("iter_count", 0))
             if not stats.get("success", False):
-                self._fail_status = st.status
+                self._fail_status, self._fail_soft = st.status, hard_k == 0
                 return "fail" if (st.status == "Infeasible_Problem_Detected" or first) else "stop"
         Xz, Uq, st.sc, st.sv = self.impl.qp.unpack(z)
         Uq = np.clip(Uq, [cfg.a_min, -cfg.delta_max], [cfg.a_max, cfg.delta_max])
