@@ -33,7 +33,7 @@ from perception.geometry import relative_poses
 from perception.labels import LabelConfig, make_label
 from perception.metrics import iou, obstacle_overlap, offroad_overlap
 
-from closed_loop.frames import vehicle_world_pose
+from closed_loop.frames import others_relative, others_world, vehicle_world_pose
 from closed_loop.front_camera import FrontCamera, FrontCameraConfig
 
 FORMAT_VERSION = 1
@@ -114,12 +114,14 @@ def run_episode(index: int, cfg: CollectConfig, out_dir: str) -> dict:
     stride = int(cfg.frame_stride.get(command, 1))
     dt = sc.dt
     horizon = int(math.ceil(cfg.label.horizon_s / dt))
-    poses, speeds, actions, frames = [], [], [], []
+    n_others = others_steps(cfg.label, dt)
+    poses, speeds, actions, frames, snaps = [], [], [], [], []
     t0 = time.perf_counter()
     status, step = None, 0
     while True:
         ego = u.vehicle
         poses.append(vehicle_world_pose(ego))
+        snaps.append(others_world(u.road, ego))
         speeds.append(float(ego.speed))
         k = stride * (cfg.stationary_stride if ego.speed < cfg.stationary_speed else 1)
         if step % k == 0:
@@ -135,11 +137,12 @@ def run_episode(index: int, cfg: CollectConfig, out_dir: str) -> dict:
     crashed_logged = bool(status.crashed)
     # keep driving (not logged) so that the last frames have a full label horizon
     crashed_after = False
-    for _ in range(horizon):
+    for k in range(max(horizon, n_others - 1)):
         a = expert.act()
         env.step(a)
         poses.append(vehicle_world_pose(u.vehicle))
-        crashed_after |= bool(u.vehicle.crashed)
+        snaps.append(others_world(u.road, u.vehicle))
+        crashed_after |= bool(u.vehicle.crashed) and k < horizon
     env.close()
     summary = {"index": index, "seed": seed, "command": command, "scenario": sc.name,
                "scenario_class": sc.scenario_class, "steps": step, "success": bool(status.success),
@@ -154,21 +157,32 @@ def run_episode(index: int, cfg: CollectConfig, out_dir: str) -> dict:
     poses_a = np.asarray(poses)
     steps_logged = [s for s, _ in frames]
     future = np.stack([poses_a[s + 1:s + 1 + horizon] for s in steps_logged])
+    others = [others_relative(snaps[s:s + n_others], poses_a[s], cam_cfg.render_range_m) for s in steps_logged]
     return write_labelled_episode(out_dir, name, cam, cfg, [f for _, f in frames], steps_logged,
                                   poses_a[steps_logged], np.asarray(speeds)[steps_logged],
                                   np.asarray(actions)[steps_logged], future, command, dt, summary,
-                                  {"frame_stride": stride, "camera": cam_cfg.to_dict()})
+                                  {"frame_stride": stride, "camera": cam_cfg.to_dict()}, others)
+
+
+def others_steps(label: LabelConfig, dt: float) -> int:
+    """How many snapshots of the other vehicles (times t, t + dt, ...) a frame's label reads: the
+    label horizon plus the conflict window."""
+    return int(math.ceil((label.horizon_s + label.conflict_window_s) / dt)) + 1
 
 
 def write_labelled_episode(out_dir: str | os.PathLike, name: str, cam: FrontCamera, cfg: CollectConfig,
                            frames: list, steps: list[int], ego_pose: np.ndarray, ego_speed: np.ndarray,
                            action: np.ndarray, future_pose: np.ndarray, command: str, dt: float,
-                           summary: dict, extra_meta: dict | None = None) -> dict:
+                           summary: dict, extra_meta: dict | None = None,
+                           others: list[tuple[np.ndarray, np.ndarray]] | None = None) -> dict:
     """Label the logged frames and write the episode file (perception.data format) and its summary,
     atomically. frames: the front camera's frames; steps: their policy steps; ego_pose (T, 3) and
     future_pose (T, F, 3): ISO world poses [m, rad] of the ego at each frame and at t + dt .. t + F dt
     (whoever drove them: the expert's own log, or an expert branch from the frame); ego_speed (T,) m/s;
-    action (T, 2) normalized. Returns the summary with the label figures added."""
+    action (T, 2) normalized; others: per frame, the other vehicles from the frame on
+    (closed_loop.frames.others_relative: poses (S, M, 3) in the frame's ego frame, sizes (M, 2)),
+    stored as `other_future_pose` / `other_size` and read by the conflict cut. Returns the summary
+    with the label figures added."""
     H, W = cam.H, cam.W
     T = len(frames)
     M = max([len(f.footprints) for f in frames] + [1])
@@ -191,6 +205,16 @@ def write_labelled_episode(out_dir: str | os.PathLike, name: str, cam: FrontCame
         "obstacle_count": np.zeros(T, np.int64),
         "command": np.full(T, command_id(command), np.int64),
     }
+    if others is not None:
+        S = max(o[0].shape[0] for o in others)
+        Mo = max([o[0].shape[1] for o in others] + [1])
+        arr["other_future_pose"] = np.full((T, S, Mo, 3), np.nan, np.float32)
+        arr["other_size"] = np.full((T, Mo, 2), np.nan, np.float32)
+        for j, (rel, sz) in enumerate(others):
+            arr["other_future_pose"][j, :rel.shape[0], :rel.shape[1]] = rel
+            arr["other_size"][j, :len(sz)] = sz
+    elif cfg.label.conflict_window_s > 0:
+        raise ValueError("the conflict cut (LabelConfig.conflict_window_s > 0) needs the other vehicles' futures")
     stats = {"obstacle_overlap": [], "offroad_overlap": [], "contour_iou": []}
     for j, f in enumerate(frames):
         m = len(f.footprints)
@@ -198,7 +222,8 @@ def write_labelled_episode(out_dir: str | os.PathLike, name: str, cam: FrontCame
         arr["obstacle_box"][j, :m] = f.boxes
         arr["obstacle_count"][j] = m
         fut = relative_poses(arr["future_pose"][j], arr["ego_pose"][j])
-        lab = make_label(cam.rig, fut, f.footprints, f.obstacle_mask, dt, cfg.label)
+        lab = make_label(cam.rig, fut, f.footprints, f.obstacle_mask, dt, cfg.label,
+                         None if others is None else others[j])
         arr["valid"][j], arr["reason"][j] = lab.valid, lab.reason
         arr["raw_label_mask"][j] = lab.raw_mask
         if lab.valid:
@@ -367,12 +392,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--lane-change-delay", type=float, nargs=2, metavar=("LO", "HI"),
                     default=CollectConfig.lane_change_delay_s,
                     help="lane-change episodes keep their lane for U(LO, HI) s first (default %(default)s)")
+    ap.add_argument("--conflict-window", type=float, default=LabelConfig.conflict_window_s, metavar="S",
+                    help="also cut each label where another vehicle will be within S s after the ego "
+                         "(perception.labels; 0: the paper's label, default %(default)s)")
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
+    if args.conflict_window < 0:
+        ap.error("--conflict-window must be >= 0")
     try:
         cfg = CollectConfig(seed=args.seed, commands=parse_commands(args.commands), traffic=args.traffic,
                             randomize_appearance=args.randomize_appearance,
-                            lane_change_delay_s=tuple(args.lane_change_delay))
+                            lane_change_delay_s=tuple(args.lane_change_delay),
+                            label=LabelConfig(conflict_window_s=args.conflict_window))
         m = collect(args.out, args.episodes, cfg, workers=args.workers, progress=not args.quiet)
     except ValueError as e:
         print(f"collect: error: {e}", file=sys.stderr)

@@ -43,10 +43,11 @@ from pathlib import Path
 import numpy as np
 
 from perception.data import MANIFEST, atomic_write_json
+from perception.labels import LabelConfig
 
 from closed_loop.collect import (CollectConfig, build_manifest, check_run_args, episode_job, lane_change_delay,
-                                 parse_commands, prepare_output, run_episodes, write_labelled_episode)
-from closed_loop.frames import vehicle_world_pose
+                                 others_steps, parse_commands, prepare_output, run_episodes, write_labelled_episode)
+from closed_loop.frames import others_relative, others_world, vehicle_world_pose
 from closed_loop.front_camera import FrontCamera
 
 __all__ = ["DaggerConfig", "expert_branch", "run_episode", "dagger", "main"]
@@ -76,29 +77,36 @@ class DaggerConfig:
         return d
 
 
-def expert_branch(env, expert, steps: int, brake: bool = False) -> tuple[np.ndarray, int | None]:
+def expert_branch(env, expert, steps: int, brake: bool = False,
+                  others_steps: int = 0) -> tuple[np.ndarray, int | None, list[dict]]:
     """Drive deep copies of `env` and its `expert` for `steps` policy steps with the expert
     (brake=True: with the expert's steering but full braking, to a standstill and never into reverse).
-    Returns the branch's ego poses after each step, (steps, 3) ISO world [x m, y m, yaw rad], and
-    the index of the first step after which the branch ego had crashed (None: it did not). The
-    originals are not touched (their random generators included)."""
+    Returns the branch's ego poses after each step, (steps, 3) ISO world [x m, y m, yaw rad], the
+    index of the first step after which the branch ego had crashed (None: it did not), and the other
+    vehicles at the branch's start and after each step (closed_loop.frames.others_world), `others_steps`
+    snapshots in all (the branch drives on as long as they need). The originals are not touched
+    (their random generators included)."""
     env_b, expert_b = copy.deepcopy((env, expert))
     u = env_b.unwrapped
     lo, hi = expert_b.acc_range
     dt = expert_b.scenario.dt
     poses = np.empty((steps, 3))
+    snaps = [others_world(u.road, u.vehicle)] if others_steps > 0 else []
     crash = None
-    for k in range(steps):
+    for k in range(max(steps, others_steps - 1)):
         a = expert_b.act()
         if brake:
             acc = -min(-lo, max(float(u.vehicle.speed), 0.0) / dt)
             a[0] = (acc - lo) / (hi - lo) * 2.0 - 1.0
         env_b.step(a)
-        poses[k] = vehicle_world_pose(u.vehicle)
-        if crash is None and u.vehicle.crashed:
-            crash = k
+        if k < steps:
+            poses[k] = vehicle_world_pose(u.vehicle)
+            if crash is None and u.vehicle.crashed:
+                crash = k
+        if len(snaps) < others_steps:
+            snaps.append(others_world(u.road, u.vehicle))
     env_b.close()
-    return poses, crash
+    return poses, crash, snaps
 
 
 def cut_before_crash(future: np.ndarray, crash: int | None, margin_steps: int, start_pose: np.ndarray) -> np.ndarray:
@@ -154,8 +162,9 @@ def run_episode(index: int, cfg: DaggerConfig, out_dir: str) -> dict:
     dt = sc.dt
     horizon = int(math.ceil(cc.label.horizon_s / dt))
     margin = int(round(cfg.branch_crash_margin_s / dt))
+    n_others = others_steps(cc.label, dt)
     limit = int(min(cfg.max_steps, sc.max_steps) if cfg.max_steps else sc.max_steps)
-    frames, steps, poses, speeds, actions, futures = [], [], [], [], [], []
+    frames, steps, poses, speeds, actions, futures, others = [], [], [], [], [], [], []
     branch_crashed = branch_braked = 0
     expert_steps = fallbacks = 0
     t0 = time.perf_counter()
@@ -166,12 +175,13 @@ def run_episode(index: int, cfg: DaggerConfig, out_dir: str) -> dict:
         k = stride * (cc.stationary_stride if ego.speed < cc.stationary_speed else 1)
         if step % k == 0:
             pose = vehicle_world_pose(ego)
-            fut, crash = expert_branch(env, expert, horizon)
+            fut, crash, snaps = expert_branch(env, expert, horizon, others_steps=n_others)
             if crash is not None and cfg.branch_brake_alternative:
-                fut_b, crash_b = expert_branch(env, expert, horizon, brake=True)
+                fut_b, crash_b, snaps_b = expert_branch(env, expert, horizon, brake=True, others_steps=n_others)
                 if crash_b is None or crash_b > crash:
-                    fut, crash = fut_b, crash_b
+                    fut, crash, snaps = fut_b, crash_b, snaps_b
                     branch_braked += 1
+            others.append(others_relative(snaps, pose, cam_cfg.render_range_m))
             frames.append(frame)
             steps.append(step)
             poses.append(pose)
@@ -206,7 +216,7 @@ def run_episode(index: int, cfg: DaggerConfig, out_dir: str) -> dict:
                                   np.asarray(actions), np.stack(futures), command, dt, summary,
                                   {"frame_stride": stride, "camera": cam_cfg.to_dict(),
                                    "dagger": {"checkpoint": str(planner.checkpoint), "beta": cfg.beta,
-                                              "planner": planner.describe()}})
+                                              "planner": planner.describe()}}, others)
 
 
 def dagger(out_dir: str | os.PathLike, episodes: int, cfg: DaggerConfig, workers: int = 1,
@@ -252,11 +262,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-brake-alternative", action="store_true",
                     help="label a branch in which the expert crashes as it is (held still before the crash), "
                          "without trying full braking first (how data/dagger1 was made)")
+    ap.add_argument("--conflict-window", type=float, default=LabelConfig.conflict_window_s, metavar="S",
+                    help="also cut each label where another vehicle will be within S s after the ego "
+                         "(perception.labels; 0: the paper's label, default %(default)s)")
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
+    if args.conflict_window < 0:
+        ap.error("--conflict-window must be >= 0")
     try:
         cc = CollectConfig(seed=args.seed, commands=parse_commands(args.commands), traffic=args.traffic,
-                           randomize_appearance=args.randomize_appearance)
+                           randomize_appearance=args.randomize_appearance,
+                           label=LabelConfig(conflict_window_s=args.conflict_window))
         cfg = DaggerConfig(collect=cc, checkpoint=args.checkpoint, beta=args.beta, max_steps=args.max_steps,
                            branch_brake_alternative=not args.no_brake_alternative)
         m = dagger(args.out, args.episodes, cfg, workers=args.workers, progress=not args.quiet)

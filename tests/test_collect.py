@@ -70,3 +70,35 @@ def test_bad_input_is_refused(tmp_path, capsys):
     f.write_text("x")
     assert main(["--out", str(f), "--episodes", "1"]) == 2
     assert "is not a folder" in capsys.readouterr().err
+
+
+def test_stored_other_vehicles_reproduce_the_labels(small_dataset):
+    """Each frame stores the other vehicles from its time on (ego frame at the frame, every policy
+    step, the label horizon plus the conflict window): relabelling a frame from the file gives the
+    stored contour, and at t they are the vehicles whose footprints the label was cut at."""
+    import json as _json
+
+    from perception.camera import CameraRig
+    from perception.geometry import box_corners, relative_poses
+    from perception.labels import LabelConfig, make_label
+
+    out, cfg, m = small_dataset
+    f = sorted(out.glob("ep_*.npz"))[0]
+    with np.load(f) as z:
+        meta = _json.loads(str(z["meta"]))
+        rig = CameraRig.from_dict(meta["rig"])
+        P, S = z["other_future_pose"], z["other_size"]
+        assert P.shape[:2] == (len(z["valid"]), 41) and P.shape[-1] == 3 and S.shape[-1] == 2
+        for j in range(0, len(z["valid"]), 7):
+            n = int(z["obstacle_count"][j])
+            ok = np.isfinite(S[j, :, 0])
+            # the footprints at t of the stored vehicles (render range) are the ones the cut used
+            fp = np.stack([box_corners(P[j, 0, i][None].astype(float), *S[j, i])[0] for i in np.nonzero(ok)[0]]) \
+                if ok.any() else np.zeros((0, 4, 2))
+            assert len(fp) == n and np.allclose(fp, z["obstacle_footprint"][j, :n], atol=1e-4)
+            fut = relative_poses(z["future_pose"][j], z["ego_pose"][j])
+            lab = make_label(rig, fut, z["obstacle_footprint"][j, :n], z["obstacle_mask"][j], meta["dt"],
+                             LabelConfig(), (P[j][:, ok].astype(float), S[j][ok].astype(float)))
+            assert lab.valid == bool(z["valid"][j])
+            if lab.valid:
+                assert np.abs(lab.contour - z["contour"][j]).max() == 0.0

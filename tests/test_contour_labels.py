@@ -102,3 +102,59 @@ def test_label_errors_are_clear():
         make_label(rig, bad, np.zeros((0, 4, 2)), np.zeros((96, 384), bool), 0.1)
     lab = make_label(rig, np.zeros((0, 3)), np.zeros((0, 4, 2)), np.zeros((96, 384), bool), 0.1)
     assert not lab.valid and lab.reason == "no_future"
+
+
+def _crossing(t_cross: float, x_cross: float = 20.0, speed: float = 8.0, dt: float = 0.1, n: int = 56):
+    """A vehicle driving left to right (-y) across the ego's straight path, its centre on the path
+    (y = 0) at t_cross s: (S, 1, 3) poses every dt from t = 0, ego frame; its size (1, 2)."""
+    t = np.arange(n) * dt
+    P = np.stack([np.full(n, x_cross), -speed * (t - t_cross), np.full(n, -math.pi / 2)], 1)
+    return P[:, None, :], np.array([[5.0, 2.0]])
+
+
+def test_conflict_cut_where_a_crossing_vehicle_arrives_after_the_ego():
+    """The ego drives straight at 10 m/s (x = 20 at t = 2 s) and a vehicle crosses its path at x = 20.
+    With a 1.5 s conflict window the label is cut before x = 20 when the vehicle gets there 0 or 1 s
+    after the ego, not when it has passed before (t = 0.5 s) or comes 3 s later."""
+    rig = default_rig()
+    fut = _straight_future()  # 10 m/s along +x from t = 0.1 s
+    om = np.zeros((96, 384), bool)
+    cfg = LabelConfig(conflict_window_s=1.5)
+    none = np.zeros((0, 4, 2))
+    for t_cross, cut in [(2.0, True), (3.0, True), (0.5, False), (5.0, False)]:
+        lab = make_label(rig, fut, none, om, 0.1, cfg, _crossing(t_cross))
+        if cut:
+            # the first ego footprint reaching the vehicle's (x 17.5 .. 22.5 along the path, 1 m wide
+            # lanes of its width) at a time within the window is dropped with everything after it
+            assert lab.cut_at >= 0, t_cross
+            front = fut[lab.cut_at - 1, 0] + 2.5
+            assert front <= 19.0 + 1e-9, (t_cross, front)
+        else:
+            assert lab.cut_at == -1, t_cross
+    # the paper's label (no window) ignores the vehicle: it is far from the path at t
+    assert make_label(rig, fut, none, om, 0.1, LabelConfig(), _crossing(2.0)).cut_at == -1
+    with pytest.raises(ValueError, match="others_future"):
+        make_label(rig, fut, none, om, 0.1, cfg)
+
+
+def test_conflict_cut_ignores_followers():
+    """A vehicle 8 m behind the ego in its lane, as fast as it, reaches every spot of the ego's path
+    0.8 s after the ego: a follower, not a conflict. The same vehicle ahead, driving towards the ego
+    (oncoming in its lane), is one."""
+    from perception.labels import conflict_footprints, first_conflict
+    cfg = LabelConfig(conflict_window_s=1.5)
+    t = np.arange(56) * 0.1
+    behind = np.stack([-8.0 + 10.0 * t, np.zeros_like(t), np.zeros_like(t)], 1)[:, None]
+    oncoming = np.stack([60.0 - 10.0 * t, np.zeros_like(t), np.full_like(t, math.pi)], 1)[:, None]
+    fut = _straight_future()
+    fps = box_corners(fut, 5.0, 2.0)
+    times = 0.1 * np.arange(1, len(fps) + 1)
+    o, ot, oh = conflict_footprints(behind, np.array([[5.0, 2.0]]), 0.1, cfg)
+    assert len(o) == 56
+    assert first_conflict(fps, times, fut[:, 2], o, ot, oh, 1.5) == -1
+    o, ot, oh = conflict_footprints(oncoming, np.array([[5.0, 2.0]]), 0.1, cfg)
+    assert len(o) == 56 and np.allclose(ot, t)
+    k = first_conflict(fps, times, fut[:, 2], o, ot, oh, 1.5)
+    # they meet at x = 30 at t = 3 s; the vehicle is within 1.5 s of a spot the ego reaches first
+    # from the ego's footprint at t_k where 60 - 10 (t_k + 1.5) <= 10 t_k + 5, i.e. t_k >= 2.0 s
+    assert abs(times[k] - 2.0) <= 0.1 + 1e-9

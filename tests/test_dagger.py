@@ -10,6 +10,7 @@ from closed_loop.dagger import DaggerConfig, cut_before_crash, dagger, expert_br
 from closed_loop.expert import Expert
 from closed_loop.frames import vehicle_world_pose
 from closed_loop.scenarios import get_scenario, make_env
+from perception.labels import LabelConfig
 
 
 def _drive(seed: int, steps: int, branch_at: int | None):
@@ -19,7 +20,7 @@ def _drive(seed: int, steps: int, branch_at: int | None):
     poses, fut = [], None
     for k in range(steps):
         if k == branch_at:
-            fut, _ = expert_branch(env, ex, 20)
+            fut, _, _ = expert_branch(env, ex, 20)
         env.step(ex.act())
         poses.append(vehicle_world_pose(env.unwrapped.vehicle))
     env.close()
@@ -47,7 +48,8 @@ def test_cut_before_crash_holds_the_pose():
 
 
 def test_expert_driven_dagger_gives_collects_labels(tmp_path):
-    cc = CollectConfig(seed=200, commands=("turn_right",))
+    # with the conflict cut on, so that the other vehicles' futures the branches record are checked too
+    cc = CollectConfig(seed=200, commands=("turn_right",), label=LabelConfig(conflict_window_s=1.5))
     ref = collect(tmp_path / "collect", 1, cc, workers=1, progress=False)
     assert ref["episodes"] == 1
     m = dagger(tmp_path / "dagger", 1, DaggerConfig(collect=cc, beta=1.0, max_steps=9), workers=1, progress=False)
@@ -59,6 +61,10 @@ def test_expert_driven_dagger_gives_collects_labels(tmp_path):
             np.testing.assert_array_equal(a[key][:n], b[key])
         np.testing.assert_allclose(a["future_pose"][:n], b["future_pose"], atol=1e-9)
         np.testing.assert_allclose(a["contour"][:n], b["contour"], atol=1e-6)
+        oa, ob = a["other_future_pose"][:n], b["other_future_pose"]  # padded to each file's most vehicles
+        mo = ob.shape[2]
+        assert np.isnan(oa[:, :, mo:]).all()
+        np.testing.assert_allclose(oa[:, :, :mo], ob, atol=1e-6)  # NaN == NaN
         meta = json.loads(str(b["meta"]))
     assert meta["driver"] == "contourdiff" and meta["expert_steps"] == 9 and meta["dagger"]["beta"] == 1.0
     # resuming does nothing; another configuration is refused
@@ -78,7 +84,7 @@ def test_braking_branch_stops_without_reversing():
         env.step(ex.act())
     before = vehicle_world_pose(env.unwrapped.vehicle)
     v0 = float(env.unwrapped.vehicle.speed)
-    fut, crash = expert_branch(env, ex, 30, brake=True)
+    fut, crash, _ = expert_branch(env, ex, 30, brake=True)
     np.testing.assert_array_equal(vehicle_world_pose(env.unwrapped.vehicle), before)  # original untouched
     assert crash is None and v0 > 3.0
     step = np.linalg.norm(np.diff(np.vstack([before, fut])[:, :2], axis=0), axis=1)
