@@ -339,3 +339,28 @@ def test_a_car_already_partly_outside_still_gets_a_plan():
     assert r.footprint_depth[0] > 0.1  # reported as it is
     assert float(r.footprint_depth[1:].max()) <= MPCConfig().violation_tol_m
     assert r.states[-1, 0] > 20.0
+
+
+def test_duality_gap_check_is_off_only_for_warm_solves(turn_corridor):
+    """Cold solves stop on OSQP's full criterion (residuals and duality gap), warm-started ones on
+    the residuals alone (MPCConfig.osqp_check_dualgap / _warm; the iterations it saves are measured
+    on recorded corridors in test_planner_recorded.py); the receding-horizon run stays inside."""
+    cfg = MPCConfig()
+    mpc = MPC(cfg)
+    cor = turn_corridor
+    r = mpc.solve(cor, 8.0, 8.0)
+    assert mpc.impl._prob.settings.check_dualgap == 1
+    for _ in range(10):
+        m = tuple(float(np.interp(0.1, r.times, r.states[:, i])) for i in range(3))
+        v = float(np.interp(0.1, r.times, r.states[:, 3]))
+        cor = cor.transformed(*m)
+        r = mpc.solve(cor, v, 8.0, u_prev=r.controls[0], guess=mpc.shifted_guess(m, 0.1))
+        assert mpc.impl._prob.settings.check_dualgap == 0
+        assert r.ok and float(r.footprint_depth[1:].max()) <= cfg.violation_tol_m
+    mpc.solve(cor, v, 8.0)  # cold again
+    assert mpc.impl._prob.settings.check_dualgap == 1
+
+
+def test_unknown_rescue_guess_is_refused():
+    with pytest.raises(ValueError, match="rescue_guess"):
+        MPC(MPCConfig(rescue_guess="nearest"))

@@ -50,3 +50,13 @@ def test_early_violation_gets_a_re_solve_beyond_the_budget(bench):
 def test_centre_line_braking_when_braking_along_the_plan_leaves(bench):
     assert _violations(bench, **RECORDED_WITH, verify_brake_centre_line=False) == [("ep_000008", 15), ("ep_000008", 16),
                                                                   ("ep_000008", 17)]
+
+
+def test_warm_solves_without_the_duality_gap_check_take_fewer_iterations(bench):
+    """OSQP >= 1.0 also waits for a small duality gap; warm-started solves do without it (median 45
+    against 80 ADMM iterations per solve on these corridors), with the footprint held either way."""
+    B, eps = bench
+    fast = B.run_mpc(eps, "osqp", "closed", 400, MPCConfig())
+    gap = B.run_mpc(eps, "osqp", "closed", 400, MPCConfig(osqp_check_dualgap_warm=True))
+    assert fast["iterations_median"] <= 0.7 * gap["iterations_median"], (fast["iterations_median"], gap["iterations_median"])
+    assert fast["footprint_violations"] == gap["footprint_violations"] == 0
