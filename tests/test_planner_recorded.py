@@ -60,3 +60,18 @@ def test_warm_solves_without_the_duality_gap_check_take_fewer_iterations(bench):
     gap = B.run_mpc(eps, "osqp", "closed", 400, MPCConfig(osqp_check_dualgap_warm=True))
     assert fast["iterations_median"] <= 0.7 * gap["iterations_median"], (fast["iterations_median"], gap["iterations_median"])
     assert fast["footprint_violations"] == gap["footprint_violations"] == 0
+
+
+def test_the_rescue_linearised_on_the_centre_line_stays_inside():
+    """Frames 0-13 of a fresh collect's lane-change episode (seed 500 + 5), replayed with the OSQP
+    settings of session 5: at frame 12 every trust-region QP fails, and one SQP iteration without
+    the trust region around the hard-braking warm start left the corridor by 0.26 m. Linearised
+    around the centre-line guess instead (MPCConfig.rescue_guess, the default) it stays inside."""
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    import bench_mpc as B
+    eps = B.load_episodes(Path(__file__).resolve().parent / "data" / "rescue_corridors")
+    session5 = dict(osqp_check_dualgap_warm=True, iter_budget_warm=300)
+    bad = B.run_mpc(eps, "osqp", "closed", 400, MPCConfig(**session5, rescue_guess="shifted"))
+    assert [(b["frame"], round(b["depth_m"], 2)) for b in bad["violating_frames"]] == [(12, 0.26)]
+    good = B.run_mpc(eps, "osqp", "closed", 400, MPCConfig(**session5, rescue_guess="centre_line"))
+    assert good["solves"] == 13 and good["violating_frames"] == []
