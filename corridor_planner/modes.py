@@ -44,6 +44,10 @@ class SelectorConfig:
     stop_quantile: float | None = 0.2
     consensus_similar_m: float = 1.5
     consensus_min_compare_m: float = 3.0  # shorter candidates (an obstacle right ahead) always agree
+    # stop memory: the chosen corridor's usable length is also capped at the shortest of the last
+    # stop_memory_frames frames' (each less the distance driven since), so a stop line that one
+    # frame's samples show holds for that many frames. 0: off
+    stop_memory_frames: int = 0
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -113,6 +117,7 @@ class ModeSelector:
         self.prev_cap_m: float | None = None  # the usable length the consensus cap left it
         self.prev_command: int | None = None
         self.kept_frames = 0
+        self.stop_memory: list[tuple[int, float]] = []  # (frames ago, usable length left, m)
 
     def select(self, candidates: list[CandidateView], command: str | int,
                motion: tuple[float, float, float] | None = None) -> Selection:
@@ -156,11 +161,24 @@ class ModeSelector:
                     similar[i] = True
                     sc += cfg.w_stay
             scores[i] = sc
+        # the stop memory moves with the ego (entries of the same command only)
+        if prev is None or motion is None:
+            self.stop_memory = []
+        else:
+            d = float(np.hypot(motion[0], motion[1]))
+            self.stop_memory = [(age + 1, left - d) for age, left in self.stop_memory
+                                if age + 1 < cfg.stop_memory_frames]
         if np.isfinite(scores).any():
             i = int(np.nanargmax(scores))
             chosen = candidates[i].corridor
             own = float(chosen.usable_length)
             cap = self.consensus_length(candidates, i)
+            if cfg.stop_memory_frames > 0:
+                now = own if cap is None else min(cap, own)
+                remembered = min([left for _, left in self.stop_memory], default=float("inf"))
+                self.stop_memory.append((0, now))
+                if remembered < now:
+                    cap = remembered
             if cap is not None and cap < own:
                 chosen = capped(chosen, cap)
             self.prev_corridor = chosen

@@ -152,3 +152,27 @@ def test_consensus_cap_travels_with_a_kept_corridor():
     kept = s.select(_views([right]), "go_straight", motion=(2.0, 0.0, 0.0))  # no straight candidate
     assert kept.mode == "fallback_keep"
     assert kept.corridor.usable_length == pytest.approx(cap - 2.0, abs=0.05)
+
+
+def test_stop_memory_holds_a_stop_line_for_its_frames():
+    """stop_memory_frames = 3: a frame whose samples stop at ~12 m caps the next two frames' corridor
+    at that stop less the distance driven (2 m a frame), then it is forgotten; off, only the frame
+    itself is capped."""
+    def straight(L):
+        return build_corridor(corridor_polygon(path_poses("straight", L), 1.5))
+
+    short = _views([straight(L) for L in (12.0, 12.5, 12.2, 11.8, 12.1, 12.3)])
+    long_ = _views([straight(L) for L in (40.0, 39.0, 38.0, 37.0, 36.0, 35.0)])
+    for n, want in ((3, [True, True, False]), (0, [False, False, False])):
+        s = ModeSelector(SelectorConfig(stop_memory_frames=n))
+        stop = s.select(short, "go_straight").corridor.usable_length
+        held = []
+        for k in range(1, 4):
+            sel = s.select(long_, "go_straight", motion=(2.0, 0.0, 0.0))
+            u = sel.corridor.usable_length
+            held.append(abs(u - (stop - 2.0 * k)) < 0.05)
+            if held[-1]:
+                assert sel.stop_cap_m == pytest.approx(stop - 2.0 * k, abs=0.05)
+            else:
+                assert u > 30.0
+        assert held == want, (n, held)
