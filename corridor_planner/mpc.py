@@ -123,6 +123,7 @@ class MPCConfig:
     max_iter: int = 200  # real-time: the iterate at max_iter is used and verified
     polish: bool = False
     osqp_rho: float = 0.1
+    osqp_adaptive_rho_tolerance: float = 5.0  # OSQP's default
     # OSQP >= 1.0 also stops only once the duality gap is small (check_dualgap). Warm-started
     # (real-time, budgeted) solves stop on the primal and dual residuals alone, as OSQP < 1.0 did:
     # about half the ADMM iterations at the median on recorded QPs (80 -> 35), and every solution's
@@ -1149,7 +1150,7 @@ class OsqpMPC:
         c = self.cfg
         return dict(eps_abs=c.eps_abs, eps_rel=c.eps_rel, max_iter=c.max_iter, polishing=c.polish, verbose=False,
                     warm_starting=True, adaptive_rho=True, check_termination=5, rho=c.osqp_rho,
-                    check_dualgap=c.osqp_check_dualgap)
+                    check_dualgap=c.osqp_check_dualgap, adaptive_rho_tolerance=c.osqp_adaptive_rho_tolerance)
 
     def build(self, x0, u_prev, Xbar, Ubar, sd: StageData, hard_stages: int,
               relax: float = 1.0, trust_region: bool = True) -> tuple[QPData, np.ndarray, np.ndarray]:
