@@ -46,8 +46,11 @@ class SelectorConfig:
     consensus_min_compare_m: float = 3.0  # shorter candidates (an obstacle right ahead) always agree
     # stop memory: the chosen corridor's usable length is also capped at the shortest of the last
     # stop_memory_frames frames' (each less the distance driven since), so a stop line that one
-    # frame's samples show holds for that many frames. 0: off
-    stop_memory_frames: int = 0
+    # frame's samples show holds for that many frames (0: off), in the planner contexts listed
+    # (crossing traffic flickers in and out of the samples at a junction; on the highway the held
+    # stop lines slowed the car: README, "Stop memory")
+    stop_memory_frames: int = 5
+    stop_memory_contexts: tuple[str, ...] = ("intersection",)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -120,10 +123,13 @@ class ModeSelector:
         self.stop_memory: list[tuple[int, float]] = []  # (frames ago, usable length left, m)
 
     def select(self, candidates: list[CandidateView], command: str | int,
-               motion: tuple[float, float, float] | None = None) -> Selection:
+               motion: tuple[float, float, float] | None = None, context: str | None = None) -> Selection:
         """motion: the current ego pose (dx, dy, dyaw) in the previous frame's ego frame (None:
-        no previous corridor is used for hysteresis or fallback)."""
+        no previous corridor is used for hysteresis or fallback); context: the planner's
+        ("intersection", "multi_lane", ...; None: unknown), which decides whether the stop memory
+        applies."""
         cfg = self.cfg
+        memory = cfg.stop_memory_frames > 0 and context in cfg.stop_memory_contexts
         cmd = COMMANDS[command_id(command)]
         prev = None  # the previous corridor, in the previous frame (compared via `motion`)
         if self.prev_corridor is not None and motion is not None and self.prev_command == command_id(command):
@@ -162,7 +168,7 @@ class ModeSelector:
                     sc += cfg.w_stay
             scores[i] = sc
         # the stop memory moves with the ego (entries of the same command only)
-        if prev is None or motion is None:
+        if prev is None or motion is None or not memory:
             self.stop_memory = []
         else:
             d = float(np.hypot(motion[0], motion[1]))
@@ -173,7 +179,7 @@ class ModeSelector:
             chosen = candidates[i].corridor
             own = float(chosen.usable_length)
             cap = self.consensus_length(candidates, i)
-            if cfg.stop_memory_frames > 0:
+            if memory:
                 now = own if cap is None else min(cap, own)
                 remembered = min([left for _, left in self.stop_memory], default=float("inf"))
                 self.stop_memory.append((0, now))

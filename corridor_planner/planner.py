@@ -512,7 +512,7 @@ class CorridorPlanner:
                              "min_width_m": cor.min_width(cor.usable_length)}
         timings["classify"] = _ms(t1)
         t1 = time.perf_counter()
-        sel = self.selector.select(views, cmd, motion)
+        sel = self.selector.select(views, cmd, motion, context)
         for i, cand in enumerate(cands):
             cand.score = float(sel.scores[i]) if i < len(sel.scores) else float("nan")
             cand.reject_reason = sel.reasons[i] if i < len(sel.reasons) and sel.reasons[i] != "ok" else ""

@@ -155,20 +155,21 @@ def test_consensus_cap_travels_with_a_kept_corridor():
 
 
 def test_stop_memory_holds_a_stop_line_for_its_frames():
-    """stop_memory_frames = 3: a frame whose samples stop at ~12 m caps the next two frames' corridor
-    at that stop less the distance driven (2 m a frame), then it is forgotten; off, only the frame
-    itself is capped."""
+    """stop_memory_frames = 3 at an intersection: a frame whose samples stop at ~12 m caps the next two
+    frames' corridor at that stop less the distance driven (2 m a frame), then it is forgotten; off,
+    or in another (or no) context, only the frame itself is capped."""
     def straight(L):
         return build_corridor(corridor_polygon(path_poses("straight", L), 1.5))
 
     short = _views([straight(L) for L in (12.0, 12.5, 12.2, 11.8, 12.1, 12.3)])
     long_ = _views([straight(L) for L in (40.0, 39.0, 38.0, 37.0, 36.0, 35.0)])
-    for n, want in ((3, [True, True, False]), (0, [False, False, False])):
+    for n, ctx, want in ((3, "intersection", [True, True, False]), (0, "intersection", [False, False, False]),
+                         (3, "multi_lane", [False, False, False]), (3, None, [False, False, False])):
         s = ModeSelector(SelectorConfig(stop_memory_frames=n))
-        stop = s.select(short, "go_straight").corridor.usable_length
+        stop = s.select(short, "go_straight", context=ctx).corridor.usable_length
         held = []
         for k in range(1, 4):
-            sel = s.select(long_, "go_straight", motion=(2.0, 0.0, 0.0))
+            sel = s.select(long_, "go_straight", motion=(2.0, 0.0, 0.0), context=ctx)
             u = sel.corridor.usable_length
             held.append(abs(u - (stop - 2.0 * k)) < 0.05)
             if held[-1]:
