@@ -277,8 +277,7 @@ class FrontCamera:
             rel_yaw = rel[:, 2] - pose[2]
             lens = np.array([road.vehicles[i].LENGTH for i in ids])
             wids = np.array([road.vehicles[i].WIDTH for i in ids])
-            for k in range(M):
-                footprints[k] = box_corners(np.array([[rel_xy[k, 0], rel_xy[k, 1], rel_yaw[k]]]), lens[k], wids[k])[0]
+            footprints = box_corners(np.concatenate([rel_xy, rel_yaw[:, None]], 1), lens, wids)
             self._draw_vehicles(img, idbuf, footprints, ids)
         obstacle_mask = idbuf > 0
         boxes = np.full((M, 4), np.nan)

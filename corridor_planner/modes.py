@@ -168,7 +168,7 @@ class ModeSelector:
                     sc += cfg.w_stay
             scores[i] = sc
         # the stop memory moves with the ego (entries of the same command only)
-        if prev is None or motion is None or not memory:
+        if prev is None or not memory:  # prev needs motion
             self.stop_memory = []
         else:
             d = float(np.hypot(motion[0], motion[1]))

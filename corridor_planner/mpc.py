@@ -42,6 +42,7 @@ import scipy.sparse as sp
 import shapely
 
 from corridor_planner.corridor import Corridor
+from perception.geometry import box_corners
 from perception.labels import EGO_LENGTH, EGO_WIDTH
 
 NX, NU = 4, 2
@@ -358,11 +359,7 @@ def to_highway_env_action(a: float, delta: float, acceleration_range=(-5.0, 5.0)
 def footprint_corners(states: np.ndarray, length: float = EGO_LENGTH, width: float = EGO_WIDTH) -> np.ndarray:
     """states (K, >=3) x, y, yaw -> (K, 4, 2) rectangle corners (rear-right, front-right,
     front-left, rear-left), same frame."""
-    X = np.asarray(states, dtype=np.float64)
-    c, s = np.cos(X[:, 2])[:, None], np.sin(X[:, 2])[:, None]
-    lx = np.array([-0.5, 0.5, 0.5, -0.5]) * length
-    ly = np.array([-0.5, -0.5, 0.5, 0.5]) * width
-    return np.stack([X[:, 0, None] + c * lx - s * ly, X[:, 1, None] + s * lx + c * ly], -1)
+    return box_corners(np.asarray(states)[:, :3], length, width)
 
 
 def footprint_violation(states: np.ndarray, polygon, length: float = EGO_LENGTH,
@@ -518,28 +515,20 @@ def stage_data(cor: Corridor, X: np.ndarray, cfg: MPCConfig, target_speed: float
     bx = Xs[:, 0, None] + c[:, None] * B[None, :, 0] - s_[:, None] * B[None, :, 1]  # (T, P+F)
     by = Xs[:, 1, None] + s_[:, None] * B[None, :, 0] + c[:, None] * B[None, :, 1]
     nB = len(B)
+    # centre and body points in one local projection, from the previous assignment or else from
+    # the guess's own path length from the ego (the centre line starts at the ego), plus each body
+    # point's offset along the car
     if s_pts_guess is not None and np.shape(s_pts_guess) == (T, 1 + nP + nF):
-        # centre and body points in one local projection from the previous assignment
-        q = np.empty((T, 1 + nB, 2))
-        q[:, 0] = Xs[:, :2]
-        q[:, 1:, 0], q[:, 1:, 1] = bx, by
-        s_q, _ = cor.project_local(q.reshape(-1, 2), s_pts_guess[:, :1 + nB].ravel())
-        s_q = s_q.reshape(T, 1 + nB)
-        s_c, s_b = s_q[:, 0], s_q[:, 1:]
+        est = s_pts_guess[:, :1 + nB]
     else:
-        # the guess's own path length from the ego (the centre line starts at the ego) for the
-        # centre, that plus each body point's offset along the car for the body points; all in
-        # one local projection
         s_est = np.cumsum(np.hypot(np.diff(X[:, 0]), np.diff(X[:, 1])))
-        q = np.empty((T, 1 + nB, 2))
-        q[:, 0] = Xs[:, :2]
-        q[:, 1:, 0], q[:, 1:, 1] = bx, by
-        est = np.empty((T, 1 + nB))
-        est[:, 0] = s_est
-        est[:, 1:] = s_est[:, None] + B[None, :, 0]
-        s_q, _ = cor.project_local(q.reshape(-1, 2), est.ravel())
-        s_q = s_q.reshape(T, 1 + nB)
-        s_c, s_b = s_q[:, 0], s_q[:, 1:]
+        est = np.concatenate([s_est[:, None], s_est[:, None] + B[None, :, 0]], 1)
+    q = np.empty((T, 1 + nB, 2))
+    q[:, 0] = Xs[:, :2]
+    q[:, 1:, 0], q[:, 1:, 1] = bx, by
+    s_q, _ = cor.project_local(q.reshape(-1, 2), np.ravel(est))
+    s_q = s_q.reshape(T, 1 + nB)
+    s_c, s_b = s_q[:, 0], s_q[:, 1:]
     if f_is_c:
         s_b = np.concatenate([s_b, np.repeat(s_c[:, None], nF, 1)], 1)
         bx = np.concatenate([bx, np.repeat(Xs[:, 0, None], nF, 1)], 1)
@@ -1135,8 +1124,7 @@ class OsqpMPC:
         self._prob = None
         self.last_qp: QPData | None = None
         self.setups = 0
-        self._max_iter_set = cfg.max_iter
-        self._dualgap_set = bool(cfg.osqp_check_dualgap)
+        self._settings_set = {"max_iter": cfg.max_iter, "check_dualgap": bool(cfg.osqp_check_dualgap)}
         self._y: np.ndarray | None = None
         self.osqp_ms = 0.0  # wall time inside OSQP (setup/update, warm start, solve), summed since creation
 
@@ -1168,15 +1156,11 @@ class OsqpMPC:
         zb = self.qp.pack(Xbar, Ubar)
         return QPData(Px, q, Ax, l, u, zb, J * cs, self.qp), Px, Ax
 
-    def _set_dualgap(self, on: bool) -> None:
-        if bool(on) != self._dualgap_set:
-            self._prob.update_settings(check_dualgap=bool(on))
-            self._dualgap_set = bool(on)
-
-    def _set_max_iter(self, n: int) -> None:
-        if n != self._max_iter_set:
-            self._prob.update_settings(max_iter=n)
-            self._max_iter_set = n
+    def _set(self, name: str, value) -> None:
+        """An OSQP setting updated only when it changes (update_settings costs a call per QP)."""
+        if self._settings_set.get(name) != value:
+            self._prob.update_settings(**{name: value})
+            self._settings_set[name] = value
 
     def solve_qp(self, x0, u_prev, Xbar, Ubar, sd: StageData, hard_stages: int, z_warm=None,
                  dual_shift: int = 0, relax: float = 1.0, max_iter: int | None = None, trust_region: bool = True,
@@ -1205,9 +1189,9 @@ class OsqpMPC:
             elif not self.cfg.warm_duals:
                 y = np.zeros(self.qp.m)
             self._prob.warm_start(x=z_warm - qd.z_bar, y=y)
-        self._set_dualgap(self.cfg.osqp_check_dualgap_warm if warm else self.cfg.osqp_check_dualgap)
+        self._set("check_dualgap", bool(self.cfg.osqp_check_dualgap_warm if warm else self.cfg.osqp_check_dualgap))
         cap = self.cfg.max_iter * (1 + self.cfg.max_iter_retries) if max_iter is None else int(max_iter)
-        self._set_max_iter(min(self.cfg.max_iter, cap))
+        self._set("max_iter", min(self.cfg.max_iter, cap))
         res = self._prob.solve(raise_error=False)
         total = int(res.info.iter)
         for _ in range(self.cfg.max_iter_retries):  # hard QP: keep iterating from where it stopped
@@ -1216,7 +1200,7 @@ class OsqpMPC:
             more = min(self.cfg.max_iter, cap - total)
             if more < self.cfg.budget_min_qp_iters:
                 break
-            self._set_max_iter(more)
+            self._set("max_iter", more)
             res = self._prob.solve(raise_error=False)
             total += int(res.info.iter)
         self.osqp_ms += (time.perf_counter() - t_osqp) * 1e3

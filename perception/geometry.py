@@ -47,14 +47,17 @@ def relative_poses(poses_world: np.ndarray, pose: np.ndarray) -> np.ndarray:
     return np.concatenate([xy, yaw[:, None]], 1)
 
 
-def box_corners(poses: np.ndarray, length: float, width: float) -> np.ndarray:
-    """Corners of oriented rectangles centred at poses (K, 3) -> (K, 4, 2), same frame as the poses.
+def box_corners(poses: np.ndarray, length: float | np.ndarray, width: float | np.ndarray) -> np.ndarray:
+    """Corners of oriented rectangles centred at poses (K, 3) -> (K, 4, 2), same frame as the poses;
+    length / width (m): one for all, or (K,) one per box.
 
     Corner order: rear-right, front-right, front-left, rear-left (counter-clockwise in a
     y-left frame). This is the paper's P_{t}^{t+k} = R(alpha_k) P_{t+k} + c_k.
     """
     poses = np.asarray(poses, dtype=np.float64).reshape(-1, 3)
-    local = np.array([[-length / 2, -width / 2], [length / 2, -width / 2],
-                      [length / 2, width / 2], [-length / 2, width / 2]])
-    R = rot2(poses[:, 2])  # (K, 2, 2)
-    return np.einsum("kij,cj->kci", R, local) + poses[:, None, :2]
+    hl = 0.5 * np.asarray(length, dtype=np.float64).reshape(-1, 1)
+    hw = 0.5 * np.asarray(width, dtype=np.float64).reshape(-1, 1)
+    lx = hl * np.array([-1.0, 1.0, 1.0, -1.0])  # (1 or K, 4) corner offsets along the box
+    ly = hw * np.array([-1.0, -1.0, 1.0, 1.0])
+    c, s = np.cos(poses[:, 2:3]), np.sin(poses[:, 2:3])
+    return np.stack([(c * lx - s * ly) + poses[:, 0:1], (s * lx + c * ly) + poses[:, 1:2]], -1)

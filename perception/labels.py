@@ -107,7 +107,7 @@ def conflict_footprints(poses_rel: np.ndarray, sizes: np.ndarray, dt: float,
     tt, mm = np.nonzero(np.isfinite(P[:n_t, :, 0]) & keep[None, :])
     if len(tt) == 0:
         return np.zeros((0, 4, 2)), np.zeros(0), np.zeros(0)
-    fps = np.stack([box_corners(P[t, m][None], sz[m, 0], sz[m, 1])[0] for t, m in zip(tt, mm)])
+    fps = box_corners(P[tt, mm], sz[mm, 0], sz[mm, 1])
     return fps, tt * float(dt), P[tt, mm, 2]
 
 
