@@ -118,6 +118,13 @@ class MPCConfig:
     # hard is a poor point to linearise around once its trust region is gone (one SQP iteration
     # from it left a footprint 0.26 m outside where the centre-line start stays inside)
     rescue_guess: str = "centre_line"
+    # a warm start whose rollout leaves the new corridor by more than this (m): the corridor changed
+    # under it (a label cut, an obstacle appearing: the shifted plan drives on past the new far
+    # end), so the solve is linearised around the cold start's centre-line guess instead when that
+    # leaves less (info["guess"]). One SQP iteration from a guess metres outside spent the whole
+    # budget without converging and braked out of the corridor, where the same iteration from
+    # the centre line stayed inside. <= 0: always the warm start
+    rewarm_depth_m: float = 1.0
     # OSQP
     eps_abs: float = 1e-3
     eps_rel: float = 1e-3
@@ -394,6 +401,18 @@ def footprint_violation(states: np.ndarray, polygon, length: float = EGO_LENGTH,
     dx, dy = V[None, :, 0] - X[:, 0, None], V[None, :, 1] - X[:, 1, None]
     pen = np.minimum(0.5 * length - np.abs(c * dx + s_ * dy), 0.5 * width - np.abs(-s_ * dx + c * dy))
     return np.maximum(depth, np.maximum(pen.max(1), 0.0))
+
+
+def corner_depth(states: np.ndarray, polygon, length: float = EGO_LENGTH, width: float = EGO_WIDTH) -> float:
+    """The largest distance (m) of a footprint corner outside `polygon` over all states (K, >=3),
+    polygon frame: part (a) of `footprint_violation` alone, a quarter of its cost (a screen for
+    guesses metres outside, not a footprint check)."""
+    corners = footprint_corners(np.asarray(states, dtype=np.float64), length, width).reshape(-1, 2)
+    shapely.prepare(polygon)
+    out = ~shapely.intersects_xy(polygon, corners[:, 0], corners[:, 1])
+    if not out.any():
+        return 0.0
+    return float(shapely.distance(shapely.points(corners[out]), polygon).max())
 
 
 # ----------------------------------------------------------------------------------------------
@@ -1413,6 +1432,7 @@ class MPC:
         self._prev: tuple[np.ndarray, np.ndarray, np.ndarray | None] | None = None  # X, U, z
         self._fail_status = ""
         self._fail_soft = False  # the failed QP had no hard corridor rows
+        self._guess_kind = "cold"  # the last solve's linearisation point: cold, warm or centre_line
         self._qp_gap = 0.0
         self._pending_shift = 0
         self._s_pts: np.ndarray | None = None
@@ -1565,7 +1585,10 @@ class MPC:
             n_it = cfg.sqp_iters_warm if self.backend == "osqp" else cfg.casadi_outer_warm
             if cfg.relinearize_on_rollout:
                 Xq, Uq = rollout_clamped(x0, Uq, cfg.dt, cfg.wheelbase_m)
+            if cfg.rewarm_depth_m > 0:
+                Xq, Uq, guess_kind = self._choose_guess(cor, x0, vt, u_prev, stop, Xq, Uq)
         Xq[0] = x0
+        self._guess_kind = guess_kind if guess is not None and cfg.rewarm_depth_m > 0 else ("cold" if guess is None else "warm")
         if iterations is not None:
             n_it = max(1, int(iterations))
         st = _SQPState(cor=cor, x0=x0, vt=vt, u_prev=u_prev, hard=hard, stop=stop, cold=guess is None,
@@ -1654,13 +1677,28 @@ class MPC:
                          solver_status=st.status, qp_states=st.Xz.copy(),
                          info={"hard_stages": 0 if st.relaxed else hard, "hard_relaxed": st.relaxed,
                                "qp_rollout_gap_m": self._qp_gap, "stop_line_m": st.stop.s_front,
-                               "overrun": stop.overrun, "corridor_stop_m": stop.s_nominal,
+                               "overrun": stop.overrun, "corridor_stop_m": stop.s_nominal, "guess": self._guess_kind,
                                "verify_iterations": n_verify, "verify_stop_m": verify_stop,
                                "budget_spent": st.budget_spent, "budget_overrun": st.budget_overrun,
                                "braked_along_path": verify_stop is not None,
                                "brake_path": brake_path if verify_stop is not None else None, "rates_relaxed": relaxed_rates,
                                "corridor_slack": None if sc is None else np.asarray(sc).copy(),
                                "speed_slack": None if sv is None else np.asarray(sv).copy()})
+
+    def _choose_guess(self, cor, x0, vt, u_prev, stop, Xq, Uq):
+        """The warm start (Xq, Uq: rolled out from x0), or the centre-line guess where the warm
+        start's footprint leaves the corridor by more than cfg.rewarm_depth_m and the centre
+        line's leaves less -> (X, U, "warm" | "centre_line")."""
+        cfg = self.cfg
+        d_warm = corner_depth(Xq[1:], cor.polygon, cfg.length_m, cfg.width_m)
+        if d_warm <= cfg.rewarm_depth_m:
+            return Xq, Uq, "warm"
+        Xc, Uc = initial_guess(x0, cor, cfg, vt, stop)
+        Uc = rate_feasible(Uc, u_prev, cfg)
+        if cfg.relinearize_on_rollout:
+            Xc, Uc = rollout_clamped(x0, Uc, cfg.dt, cfg.wheelbase_m)
+        d_c = corner_depth(Xc[1:], cor.polygon, cfg.length_m, cfg.width_m)
+        return (Xc, Uc, "centre_line") if d_c < d_warm else (Xq, Uq, "warm")
 
     def _sqp_iteration(self, st: "_SQPState") -> str:
         """One SQP (OSQP) or outer (CasADi) iteration at st.Xq/st.Uq; updates st. Returns "ok",

@@ -239,25 +239,29 @@ def classify_manoeuvre(centre: np.ndarray, context: str | None = None,
 # ----------------------------------------------------------------------------------------------
 # centre-line geometry (shared with corridor_planner.corridor)
 class Caster:
-    """Casts single lines o + t n against a polygon's edges (a, b) (prepared once)."""
+    """Casts single lines o + t n against a polygon's edges (a, b) (prepared once).
+
+    Same rule as `cast_cross_sections`: an edge crosses the line where its two ends lie on
+    different sides of it, each vertex's side decided once (robust where the line passes
+    through a vertex)."""
 
     def __init__(self, a: np.ndarray, b: np.ndarray):
         self.ax, self.ay = a[:, 0].copy(), a[:, 1].copy()
-        self.ex, self.ey = (b - a)[:, 0].copy(), (b - a)[:, 1].copy()
+        self.bx, self.by = b[:, 0].copy(), b[:, 1].copy()
 
     def __call__(self, o: np.ndarray, n: np.ndarray, max_t: float):
         """-> (t_minus, t_plus, inside): the nearest crossings below/above t = 0 (clipped to
         +-max_t) and whether o is inside (odd number of crossings for t > 0)."""
         nx, ny = float(n[0]), float(n[1])
-        aox = self.ax - float(o[0])
-        aoy = self.ay - float(o[1])
-        den = nx * self.ey - ny * self.ex
-        ok = np.abs(den) > 1e-12
-        den = np.where(ok, den, 1.0)
-        t = (aox * self.ey - aoy * self.ex) / den
-        u = (aox * ny - aoy * nx) / den
-        hit = ok & (u >= 0.0) & (u < 1.0)
-        th = t[hit]
+        ox, oy = float(o[0]), float(o[1])
+        da = nx * (self.ay - oy) - ny * (self.ax - ox)
+        db = nx * (self.by - oy) - ny * (self.bx - ox)
+        hit = (da > 0.0) != (db > 0.0)
+        da, db = da[hit], db[hit]
+        u = da / (da - db)
+        px = self.ax[hit] + u * (self.bx[hit] - self.ax[hit]) - ox
+        py = self.ay[hit] + u * (self.by[hit] - self.ay[hit]) - oy
+        th = (px * nx + py * ny) / (nx * nx + ny * ny)
         pos = th[th > 0]
         neg = th[th <= 0]
         tp = min(float(pos.min()), max_t) if len(pos) else max_t
@@ -413,16 +417,24 @@ def cast_cross_sections(a: np.ndarray, b: np.ndarray, origins: np.ndarray, norma
     origins, normals: (S, 2). Returns (t_minus (S,), t_plus (S,), inside (S,)): the nearest
     boundary crossings below and above t = 0 (clipped to +-max_t) and whether o is inside
     (odd number of crossings for t > 0).
+
+    An edge crosses a line where its two ends lie on different sides of it (side > 0 against
+    <= 0). Each vertex's side is computed once, so the two edges meeting at a vertex on the line
+    agree: a line through a vertex (a cross-section through the corner of the ego's box, say)
+    counts one crossing there where the boundary passes through and none or two where it only
+    touches, never a spurious odd or even count from rounding an edge parameter near 0 or 1.
     """
     o = origins[:, None, :]
     n = normals[:, None, :]
-    e = (b - a)[None]
-    ao = a[None] - o
-    den = n[..., 0] * e[..., 1] - n[..., 1] * e[..., 0]
+    da = n[..., 0] * (a[None, :, 1] - o[..., 1]) - n[..., 1] * (a[None, :, 0] - o[..., 0])
+    db = n[..., 0] * (b[None, :, 1] - o[..., 1]) - n[..., 1] * (b[None, :, 0] - o[..., 0])
+    hit = (da > 0.0) != (db > 0.0)
     with np.errstate(divide="ignore", invalid="ignore"):
-        t = (ao[..., 0] * e[..., 1] - ao[..., 1] * e[..., 0]) / den
-        u = (ao[..., 0] * n[..., 1] - ao[..., 1] * n[..., 0]) / den
-    hit = (np.abs(den) > 1e-12) & (u >= 0.0) & (u < 1.0)
+        u = np.where(hit, da / (da - db), 0.0)
+    e = (b - a)[None]
+    px = a[None, :, 0] + u * e[..., 0] - o[..., 0]
+    py = a[None, :, 1] + u * e[..., 1] - o[..., 1]
+    t = (px * n[..., 0] + py * n[..., 1]) / (n[..., 0] ** 2 + n[..., 1] ** 2)
     tp = np.where(hit & (t > 0), t, np.inf).min(1)
     tm = np.where(hit & (t <= 0), t, -np.inf).max(1)
     inside = (np.count_nonzero(hit & (t > 0), axis=1) % 2) == 1

@@ -143,3 +143,62 @@ def test_the_planner_uses_this_classifier():
     code = ("import sys, perception.manoeuvre, perception.evaluate; "
             "bad = [m for m in sys.modules if m.split('.')[0] == 'corridor_planner']; assert not bad, bad")
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def _step_polygon():
+    """The ego's box (5 m x 2.2 m, front corners at x = 2.5) joined to a 2.07 m label that widens
+    on a left bend: the shape of a label corridor with its blind zone filled (label vertices every
+    0.5 m from x = 3, on the grid the centre line is resampled on)."""
+    from shapely.geometry import Polygon
+    x = np.arange(3.0, 20.01, 0.5)
+    lo = -1.035 - 0.02 * np.maximum(x - 8.0, 0.0)
+    hi = 1.035 + 0.06 * np.maximum(x - 8.0, 0.0)
+    ring = [(-2.5, -1.1), (2.5, -1.1)] + list(zip(x, lo)) + list(zip(x[::-1], hi[::-1])) + [(2.5, 1.1), (-2.5, 1.1)]
+    return Polygon(ring)
+
+
+def test_cross_sections_through_polygon_vertices_match_shapely():
+    """Sections cast exactly through vertices (x = 2.5, 3.0, ... on the polygon's own vertex grid)
+    find the chord shapely finds and the right inside/outside parity (a rounded edge parameter
+    once reported the section at the ego's box corner outside: zero width, which cut the width
+    repair short)."""
+    import shapely
+    from perception.manoeuvre import Caster, cast_cross_sections
+
+    poly = _step_polygon()
+    ring = np.asarray(poly.exterior.coords)
+    a, b = ring[:-1], ring[1:]
+    xs = np.arange(-2.0, 19.51, 0.25)
+    o = np.stack([xs, np.zeros_like(xs)], 1)
+    n = np.tile([0.0, 1.0], (len(xs), 1))
+    lo, hi, ins = cast_cross_sections(a, b, o, n, 25.0)
+    assert ins.all()
+    cast = Caster(a, b)
+    for i, x in enumerate(xs):
+        chord = shapely.intersection(poly, shapely.LineString([(x, -25.0), (x, 25.0)]))
+        ys = shapely.get_coordinates(chord)[:, 1]
+        assert lo[i] == pytest.approx(ys.min(), abs=1e-9) and hi[i] == pytest.approx(ys.max(), abs=1e-9), x
+        tm, tp, inside = cast(o[i], n[i], 25.0)
+        assert inside and (tm, tp) == pytest.approx((lo[i], hi[i]), abs=1e-12)
+    # the section at the box corner as recorded corridors cast it (headings a rounding error off
+    # zero): inside, full width (one of these read outside, zero width, before)
+    for oy, nx in ((-1.85037171e-17, -3.70074342e-17), (0.0, 0.0), (1e-17, 1e-17)):
+        lo1, hi1, ins1 = cast_cross_sections(a, b, np.array([[2.5, oy]]), np.array([[nx, 1.0]]), 25.0)
+        assert ins1[0] and (lo1[0], hi1[0]) == pytest.approx((-1.1, 1.1), abs=1e-9)
+        assert cast(np.array([2.5, oy]), np.array([nx, 1.0]), 25.0) == pytest.approx((-1.1, 1.1, True), abs=1e-9)
+    # a point outside (beyond the far end, and beside the box) is outside
+    _, _, ins_out = cast_cross_sections(a, b, np.array([[21.0, 0.0], [0.0, 1.5]]), np.array([[0.0, 1.0], [1.0, 0.0]]), 25.0)
+    assert not ins_out.any()
+
+
+def test_width_repair_runs_past_the_ego_box_corner():
+    """The corridor's width repair widens the whole bend of the step polygon: no section at the
+    box corner (s = 2.5) reads as zero width any more, so the repaired tube does not stop there."""
+    from corridor_planner.corridor import build_corridor
+
+    cor = build_corridor(_step_polygon())
+    w = (cor.hi - cor.lo)[cor.s <= cor.length - 1.0]  # (the march's last sections close the far end)
+    assert w.min() >= 2.3 - 1e-3 and cor.usable_length >= cor.length - 1.0
+    assert np.any(np.abs(cor.s - 2.5) < 1e-9)
+    # the bend (x > 8) was widened beyond its raw width by the curve allowance
+    assert cor.polygon.area > _step_polygon().area + 1.0

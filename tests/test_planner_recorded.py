@@ -20,7 +20,7 @@ from corridor_planner import MPCConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = Path(__file__).resolve().parent / "data" / "lane_change_corridors"
-RECORDED_WITH = dict(osqp_check_dualgap_warm=True, iter_budget_warm=300, rescue_guess="shifted")
+RECORDED_WITH = dict(osqp_check_dualgap_warm=True, iter_budget_warm=300, rescue_guess="shifted", rewarm_depth_m=0.0)
 
 
 @pytest.fixture(scope="module")
@@ -75,3 +75,18 @@ def test_the_rescue_linearised_on_the_centre_line_stays_inside():
     assert [(b["frame"], round(b["depth_m"], 2)) for b in bad["violating_frames"]] == [(12, 0.26)]
     good = B.run_mpc(eps, "osqp", "closed", 400, MPCConfig(**session5, rescue_guess="centre_line"))
     assert good["solves"] == 13 and good["violating_frames"] == []
+
+
+def test_a_warm_start_far_outside_is_replaced_by_the_centre_line():
+    """Frames 0-31 of a fresh collect's left turn (seed 500 + 6 of a second collect): at frame 31
+    the label is cut short (an obstacle) while the shifted plan drives on through the bend; its
+    rollout leaves the new corridor by ~11 m. Linearised there, one SQP iteration spent the budget
+    without converging and braked out of the corridor by 0.21 m (CasADi from a cold start stays
+    inside); linearised on the centre-line guess (MPCConfig.rewarm_depth_m) it stays inside."""
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    import bench_mpc as B
+    eps = B.load_episodes(Path(__file__).resolve().parent / "data" / "rewarm_corridors")
+    bad = B.run_mpc(eps, "osqp", "closed", 400, MPCConfig(rewarm_depth_m=0.0))
+    assert [(b["frame"], round(b["depth_m"], 2), b["reference_depth_m"]) for b in bad["violating_frames"]] == [(31, 0.21, 0.0)]
+    good = B.run_mpc(eps, "osqp", "closed", 400, MPCConfig())
+    assert good["solves"] == 31 and good["violating_frames"] == []
