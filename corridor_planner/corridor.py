@@ -26,6 +26,7 @@ from scipy.ndimage import maximum_filter1d, minimum_filter1d
 import shapely
 from shapely.geometry import Polygon
 
+from corridor_planner import kernels
 from perception.labels import EGO_LENGTH, EGO_WIDTH
 from perception.manoeuvre import (KAPPA_MAX, Caster as _Caster, cast_cross_sections, march_centre_line,  # noqa: F401
                                   resample_polyline, smooth_centre_line)
@@ -234,7 +235,6 @@ class Corridor:
         tangents."""
         p = np.asarray(points, dtype=np.float64).reshape(-1, 2)
         C, S = self.centre, self.s
-        nS = len(S)
         segs = self.__dict__.get("_seg_cache")
         if segs is None:
             D = np.diff(C, axis=0)
@@ -243,34 +243,10 @@ class Corridor:
             lo_t[0], hi_t[-1] = -np.inf, np.inf  # beyond the ends: along the end tangents
             segs = self.__dict__["_seg_cache"] = (D, np.maximum((D * D).sum(1), 1e-12), lo_t, hi_t)
         D, L2s, LOT, HIT = segs
-        s_out = np.asarray(s0, dtype=np.float64).reshape(-1).copy()
-        e_out = np.zeros(len(p))
-        todo = np.arange(len(p))
-        offs = np.arange(-k, k + 1)
-        for _ in range(max(1, iters)):
-            pp = p[todo]
-            i = np.minimum(np.maximum(np.searchsorted(S, s_out[todo], side="right") - 1, 0), nS - 2)
-            cand = np.minimum(np.maximum(i[:, None] + offs, 0), nS - 2)  # (N, 2k+1)
-            a = C[cand]
-            d = D[cand]
-            L2 = L2s[cand]
-            r = pp[:, None, :] - a
-            t = (r[..., 0] * d[..., 0] + r[..., 1] * d[..., 1]) / L2
-            t = np.maximum(np.minimum(t, HIT[cand]), LOT[cand])
-            qx = r[..., 0] - t * d[..., 0]
-            qy = r[..., 1] - t * d[..., 1]
-            j = np.argmin(qx * qx + qy * qy, axis=1)
-            ar = np.arange(len(pp))
-            cj = cand[ar, j]
-            seg = np.sqrt(L2[ar, j])
-            s_out[todo] = S[cj] + t[ar, j] * seg
-            dj, rj = d[ar, j], r[ar, j]
-            e_out[todo] = (dj[:, 0] * rj[:, 1] - dj[:, 1] * rj[:, 0]) / seg
-            edge = ((cj == i - k) & (cj > 0)) | ((cj == i + k) & (cj < nS - 2))
-            if not edge.any():
-                break
-            todo = todo[edge]
-        return s_out, e_out
+        s0 = np.asarray(s0, dtype=np.float64).reshape(-1)
+        # the search per point, compiled (corridor_planner.kernels): it runs every SQP iteration
+        return kernels.project_local(np.ascontiguousarray(p), np.ascontiguousarray(s0), C, S, D, L2s, LOT, HIT,
+                                     int(iters), int(k))
 
     def contains(self, points: np.ndarray) -> np.ndarray:
         p = np.asarray(points, dtype=np.float64).reshape(-1, 2)

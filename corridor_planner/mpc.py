@@ -41,6 +41,7 @@ import numpy as np
 import scipy.sparse as sp
 import shapely
 
+from corridor_planner import kernels
 from corridor_planner.corridor import Corridor
 from perception.geometry import box_corners
 from perception.labels import EGO_LENGTH, EGO_WIDTH
@@ -112,7 +113,9 @@ class MPCConfig:
     # the car needs, e.g. standing still or creeping at a low speed in a tight corridor; the
     # rescued plan's footprint is verified like every other (info["trust_relaxed"])
     rescue_without_trust: bool = True
-    rescue_sqp_iters: int = 1  # SQP iterations of the rescue solve (within the warm budget)
+    rescue_sqp_iters: int = 1  # SQP iterations of the rescue solve (within its budget)
+    # ADMM iterations of a warm solve's rescue (after a failed attempt; at most iter_budget_warm); 0: iter_budget_warm
+    rescue_iter_budget: int = 150
     # the rescue's linearisation point: "centre_line" (the cold start's: along the corridor's centre
     # line at a speed it admits) or "shifted" (the warm start that failed). A warm start that brakes
     # hard is a poor point to linearise around once its trust region is gone (one SQP iteration
@@ -125,6 +128,13 @@ class MPCConfig:
     # budget without converging and braked out of the corridor, where the same iteration from
     # the centre line stayed inside. <= 0: always the warm start
     rewarm_depth_m: float = 1.0
+    # the last plan was a braking fallback (braked along its path after the footprint check, or the
+    # braking trajectory of a failed solve), not the optimiser's: its shift is linearised around the
+    # centre-line guess instead. Around a trajectory braking to a standstill the linear model has no
+    # lateral authority (yaw rate ~ v) and the trust region holds the plan to braking, so every
+    # following solve failed its footprint check too and braked again: a car stopping 25 m before a
+    # free stop line, frame after frame, each solve spending the whole budget
+    rewarm_after_brake: bool = True
     # OSQP
     eps_abs: float = 1e-3
     eps_rel: float = 1e-3
@@ -142,6 +152,7 @@ class MPCConfig:
     warm_duals: bool = True
     cost_scale: float = 1e-3  # the QP's objective is multiplied by this (OSQP's dual tolerance is absolute)
     max_iter_retries: int = 1  # a QP not converged at max_iter continues this many times more
+    retry_prim_res_max: float = 0.15  # ... only when its primal residual is at most this (nearly there)
     accept_prim_res: float = 5e-2  # a solve stopped at max_iter is used when its primal residual is this small
     # real-time budget of one warm-started solve, in OSQP (ADMM) iterations summed over its QPs
     # (deterministic, unlike a wall-clock deadline; ~0.01 ms each here): a further SQP iteration,
@@ -202,14 +213,10 @@ def _rk4_step(px: float, py: float, psi: float, v: float, a: float, d: float, dt
 
 
 def rollout(x0: np.ndarray, controls: np.ndarray, dt: float, L: float = EGO_LENGTH) -> np.ndarray:
-    """x0 (4,), controls (T, 2) -> states (T+1, 4) with the RK4 discretisation (scalar maths:
-    this runs every solve)."""
-    out = [tuple(float(v) for v in x0)]
-    x = out[0]
-    for a, d in np.asarray(controls, dtype=np.float64).tolist():
-        x = _rk4_step(*x, a, d, dt, L)
-        out.append(x)
-    return np.array(out)
+    """x0 (4,), controls (T, 2) -> states (T+1, 4) with the RK4 discretisation (compiled:
+    this runs every SQP iteration; `_rk4_step` is the same step in Python)."""
+    return kernels.rk4_rollout(np.asarray(x0, dtype=np.float64).reshape(NX),
+                               np.ascontiguousarray(controls, dtype=np.float64).reshape(-1, NU), float(dt), float(L))
 
 
 def rollout_clamped(x0: np.ndarray, controls: np.ndarray, dt: float, L: float = EGO_LENGTH):
@@ -276,66 +283,10 @@ def linearize(xbar: np.ndarray, ubar: np.ndarray, dt: float, L: float = EGO_LENG
 def linearize_fast(xbar: np.ndarray, ubar: np.ndarray, dt: float, L: float = EGO_LENGTH):
     """linearize() exploiting the model's structure (only yaw and speed enter the dynamics):
     -> (A (T, 4, 4), B (T, 4, 2), F (T, 4)) with F the RK4 step at (xbar, ubar) (the affine term
-    of linearize() is F - A xbar - B ubar)."""
-    h = dt
-    n = len(xbar)
-    psi, v = xbar[:, 2], xbar[:, 3]
-    a, d = ubar[:, 0], ubar[:, 1]
-    td = np.tan(d)
-    beta = np.arctan(0.5 * td)
-    dbeta = 0.5 * (1.0 + td * td) / (1.0 + 0.25 * td * td)
-    kk = 2.0 / L
-    sbk, cbk = np.sin(beta) * kk, np.cos(beta) * kk
-    # derivatives are 4-vectors over (psi, v, a, delta), stored as (T, 4)
-    e_d = np.zeros((n, 4))
-    e_d[:, 3] = dbeta
-    w = (1.0, 2.0, 2.0, 1.0)
-    cs = (0.0, 0.5 * h, 0.5 * h, h)
-    Fx = np.zeros(n)
-    Fy = np.zeros(n)
-    Fp = np.zeros(n)
-    dFx = np.zeros((n, 4))
-    dFy = np.zeros((n, 4))
-    dFp = np.zeros((n, 4))
-    psi_i = psi
-    dpsi_i = np.zeros((n, 4))
-    dpsi_i[:, 0] = 1.0
-    for i in range(4):
-        vi = v + cs[i] * a
-        dvi = np.array([0.0, 1.0, cs[i], 0.0])
-        th = psi_i + beta
-        c, s = np.cos(th), np.sin(th)
-        dth = dpsi_i + e_d
-        kx, ky, kp = vi * c, vi * s, vi * sbk
-        dkx = c[:, None] * dvi - (vi * s)[:, None] * dth
-        dky = s[:, None] * dvi + (vi * c)[:, None] * dth
-        dkp = sbk[:, None] * dvi
-        dkp[:, 3] += vi * cbk * dbeta
-        wi = w[i]
-        Fx += wi * kx
-        Fy += wi * ky
-        Fp += wi * kp
-        dFx += wi * dkx
-        dFy += wi * dky
-        dFp += wi * dkp
-        if i < 3:
-            psi_i = psi + cs[i + 1] * kp
-            dpsi_i = cs[i + 1] * dkp
-            dpsi_i[:, 0] += 1.0
-    h6 = h / 6.0
-    F = np.stack([xbar[:, 0] + h6 * Fx, xbar[:, 1] + h6 * Fy, psi + h6 * Fp, v + h * a], 1)
-    A = np.zeros((n, 4, 4))
-    A[:, 0, 0] = A[:, 1, 1] = A[:, 3, 3] = 1.0
-    A[:, 0, 2:] = h6 * dFx[:, :2]
-    A[:, 1, 2:] = h6 * dFy[:, :2]
-    A[:, 2, 2:] = h6 * dFp[:, :2]
-    A[:, 2, 2] += 1.0
-    B = np.zeros((n, 4, 2))
-    B[:, 0] = h6 * dFx[:, 2:]
-    B[:, 1] = h6 * dFy[:, 2:]
-    B[:, 2] = h6 * dFp[:, 2:]
-    B[:, 3, 0] = h
-    return A, B, F
+    of linearize() is F - A xbar - B ubar). Compiled (`kernels.rk4_linearize`): it runs every SQP
+    iteration; agrees with linearize() to rounding."""
+    return kernels.rk4_linearize(np.ascontiguousarray(xbar, dtype=np.float64),
+                                 np.ascontiguousarray(ubar, dtype=np.float64), float(dt), float(L))
 
 
 def steer_for_curvature(kappa: np.ndarray, L: float = EGO_LENGTH, delta_max: float = math.pi / 4) -> np.ndarray:
@@ -397,10 +348,8 @@ def footprint_violation(states: np.ndarray, polygon, length: float = EGO_LENGTH,
         d[out] = shapely.distance(shapely.points(corners[out]), poly)
         depth = d.reshape(K, 4).max(1)
     V = shapely.get_coordinates(poly)  # every ring's vertices
-    c, s_ = np.cos(X[:, 2])[:, None], np.sin(X[:, 2])[:, None]
-    dx, dy = V[None, :, 0] - X[:, 0, None], V[None, :, 1] - X[:, 1, None]
-    pen = np.minimum(0.5 * length - np.abs(c * dx + s_ * dy), 0.5 * width - np.abs(-s_ * dx + c * dy))
-    return np.maximum(depth, np.maximum(pen.max(1), 0.0))
+    pen = kernels.vertex_penetration(np.ascontiguousarray(X[:, :3]), np.ascontiguousarray(V), float(length), float(width))
+    return np.maximum(depth, pen)
 
 
 def corner_depth(states: np.ndarray, polygon, length: float = EGO_LENGTH, width: float = EGO_WIDTH) -> float:
@@ -1019,10 +968,15 @@ def rate_feasible(U: np.ndarray, u_prev: np.ndarray, cfg: MPCConfig) -> np.ndarr
     du = np.diff(np.vstack([prev[None], out]), axis=0)
     if np.all(np.abs(du) <= r + 1e-12):
         return out
-    for k in range(len(out)):
-        out[k] = np.clip(out[k], np.maximum(prev - r, lo), np.minimum(prev + r, hi))
-        prev = out[k]
-    return out
+    # sequential, in scalar maths (numpy's per-call overhead dominates on 2-vectors)
+    (ra, rd), (la, ld), (ha, hd) = r.tolist(), lo.tolist(), hi.tolist()
+    pa, pd = prev.tolist()
+    rows = out.tolist()
+    for k, (a, d) in enumerate(rows):
+        pa = min(max(a, max(pa - ra, la)), min(pa + ra, ha))
+        pd = min(max(d, max(pd - rd, ld)), min(pd + rd, hd))
+        rows[k] = (pa, pd)
+    return np.array(rows, dtype=np.float64).reshape(out.shape)
 
 
 def brake_along_path(x0: np.ndarray, u_prev: np.ndarray, X: np.ndarray, U: np.ndarray, cfg: MPCConfig):
@@ -1216,6 +1170,8 @@ class OsqpMPC:
         for _ in range(self.cfg.max_iter_retries):  # hard QP: keep iterating from where it stopped
             if res.info.status_val != 7 or res.info.prim_res <= self.cfg.accept_prim_res:
                 break
+            if res.info.prim_res > self.cfg.retry_prim_res_max:
+                break  # far from converged: the caller's next attempt, not more of the same
             more = min(self.cfg.max_iter, cap - total)
             if more < self.cfg.budget_min_qp_iters:
                 break
@@ -1433,6 +1389,8 @@ class MPC:
         self._fail_status = ""
         self._fail_soft = False  # the failed QP had no hard corridor rows
         self._guess_kind = "cold"  # the last solve's linearisation point: cold, warm or centre_line
+        self._prev_braked = False  # the last result was a braking fallback
+        self._shifted: tuple | None = None  # the last shifted_guess (X, U) and whether it shifts a brake
         self._qp_gap = 0.0
         self._pending_shift = 0
         self._s_pts: np.ndarray | None = None
@@ -1440,6 +1398,8 @@ class MPC:
     def reset(self):
         self._prev = None
         self._s_pts = None
+        self._prev_braked = False
+        self._shifted = None
 
     def times(self) -> np.ndarray:
         return np.arange(self.cfg.horizon + 1) * self.cfg.dt
@@ -1483,6 +1443,7 @@ class MPC:
         Xn[:, 1] = -s * px + c * py
         Xn[:, 2] = Xs[:, 2] - dyaw
         Xn[:, 3] = np.maximum(Xn[:, 3], 0.0)
+        self._shifted = (Xn, Us, self._prev_braked)
         return Xn, Us
 
     # ---- solve --------------------------------------------------------------------------------
@@ -1569,12 +1530,14 @@ class MPC:
         except Exception:
             depth = None
         self._prev = (X, U, None)
+        self._prev_braked = True
         return MPCResult(X, U, self.times(), False, f"braking:{reason}", self.backend,
                          solve_ms=(time.perf_counter() - t0) * 1e3, footprint_depth=depth, solver_status=reason)
 
     def _solve(self, cor, x0, vt, u_prev, guess, iterations, hard, t0, trust_region: bool = True):
         cfg = self.cfg
         stop = stop_line(cor, float(x0[3]), float(u_prev[0]), cfg)
+        guess_kind = "cold" if guess is None else "warm"
         if guess is None:
             Xq, Uq = initial_guess(x0, cor, cfg, vt, stop)
             n_it = cfg.sqp_iters_cold if self.backend == "osqp" else cfg.casadi_outer_cold
@@ -1585,15 +1548,19 @@ class MPC:
             n_it = cfg.sqp_iters_warm if self.backend == "osqp" else cfg.casadi_outer_warm
             if cfg.relinearize_on_rollout:
                 Xq, Uq = rollout_clamped(x0, Uq, cfg.dt, cfg.wheelbase_m)
-            if cfg.rewarm_depth_m > 0:
-                Xq, Uq, guess_kind = self._choose_guess(cor, x0, vt, u_prev, stop, Xq, Uq)
+            after_brake = (cfg.rewarm_after_brake and self._shifted is not None and guess[0] is self._shifted[0]
+                           and self._shifted[2])
+            if after_brake or cfg.rewarm_depth_m > 0:
+                Xq, Uq, guess_kind = self._choose_guess(cor, x0, vt, u_prev, stop, Xq, Uq, after_brake)
         Xq[0] = x0
-        self._guess_kind = guess_kind if guess is not None and cfg.rewarm_depth_m > 0 else ("cold" if guess is None else "warm")
+        self._guess_kind = guess_kind
         if iterations is not None:
             n_it = max(1, int(iterations))
         st = _SQPState(cor=cor, x0=x0, vt=vt, u_prev=u_prev, hard=hard, stop=stop, cold=guess is None,
                        Xq=Xq, Uq=Uq, X=Xq, Xz=Xq, trust_region=trust_region,
-                       budget=0 if guess is None or self.backend != "osqp" else cfg.iter_budget_warm)
+                       budget=0 if guess is None or self.backend != "osqp" else (
+                           min(cfg.rescue_iter_budget, cfg.iter_budget_warm or cfg.rescue_iter_budget)
+                           if not trust_region and cfg.rescue_iter_budget > 0 else cfg.iter_budget_warm))
         max_it = n_it + cfg.sqp_extra_iters
         depth = None
         while st.it < max_it and st.may_iterate(cfg.budget_min_qp_iters):
@@ -1667,6 +1634,7 @@ class MPC:
                 st.X, st.Uq, depth = Xb, Ub, db
         X, Uq, sc, sv = st.X, st.Uq, st.sc, st.sv
         self._prev = (X.copy(), Uq.copy(), None)
+        self._prev_braked = verify_stop is not None
         max_sc = float(np.max(sc)) if sc is not None else 0.0
         max_sv = float(np.max(sv)) if sv is not None else 0.0
         soft = max_sc > 1e-3 or max_sv > 1e-2 or st.relaxed or verify_stop is not None
@@ -1685,18 +1653,22 @@ class MPC:
                                "corridor_slack": None if sc is None else np.asarray(sc).copy(),
                                "speed_slack": None if sv is None else np.asarray(sv).copy()})
 
-    def _choose_guess(self, cor, x0, vt, u_prev, stop, Xq, Uq):
-        """The warm start (Xq, Uq: rolled out from x0), or the centre-line guess where the warm
-        start's footprint leaves the corridor by more than cfg.rewarm_depth_m and the centre
-        line's leaves less -> (X, U, "warm" | "centre_line")."""
+    def _choose_guess(self, cor, x0, vt, u_prev, stop, Xq, Uq, after_brake: bool = False):
+        """The warm start (Xq, Uq: rolled out from x0), or the centre-line guess: after a braking
+        fallback (after_brake), and where the warm start's footprint leaves the corridor by more
+        than cfg.rewarm_depth_m and the centre line's leaves less -> (X, U, "warm" | "centre_line"
+        | "centre_line_after_brake")."""
         cfg = self.cfg
-        d_warm = corner_depth(Xq[1:], cor.polygon, cfg.length_m, cfg.width_m)
-        if d_warm <= cfg.rewarm_depth_m:
-            return Xq, Uq, "warm"
+        if not after_brake:
+            d_warm = corner_depth(Xq[1:], cor.polygon, cfg.length_m, cfg.width_m)
+            if d_warm <= cfg.rewarm_depth_m:
+                return Xq, Uq, "warm"
         Xc, Uc = initial_guess(x0, cor, cfg, vt, stop)
         Uc = rate_feasible(Uc, u_prev, cfg)
         if cfg.relinearize_on_rollout:
             Xc, Uc = rollout_clamped(x0, Uc, cfg.dt, cfg.wheelbase_m)
+        if after_brake:
+            return Xc, Uc, "centre_line_after_brake"
         d_c = corner_depth(Xc[1:], cor.polygon, cfg.length_m, cfg.width_m)
         return (Xc, Uc, "centre_line") if d_c < d_warm else (Xq, Uq, "warm")
 

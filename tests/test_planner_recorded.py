@@ -20,7 +20,8 @@ from corridor_planner import MPCConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = Path(__file__).resolve().parent / "data" / "lane_change_corridors"
-RECORDED_WITH = dict(osqp_check_dualgap_warm=True, iter_budget_warm=300, rescue_guess="shifted", rewarm_depth_m=0.0)
+RECORDED_WITH = dict(osqp_check_dualgap_warm=True, iter_budget_warm=300, rescue_guess="shifted", rewarm_depth_m=0.0,
+                     rewarm_after_brake=False, rescue_iter_budget=0, retry_prim_res_max=1e9)
 
 
 @pytest.fixture(scope="module")
@@ -70,7 +71,8 @@ def test_the_rescue_linearised_on_the_centre_line_stays_inside():
     sys.path.insert(0, str(ROOT / "benchmarks"))
     import bench_mpc as B
     eps = B.load_episodes(Path(__file__).resolve().parent / "data" / "rescue_corridors")
-    session5 = dict(osqp_check_dualgap_warm=True, iter_budget_warm=300)
+    session5 = dict(osqp_check_dualgap_warm=True, iter_budget_warm=300, rewarm_after_brake=False, rescue_iter_budget=0,
+                    retry_prim_res_max=1e9)
     bad = B.run_mpc(eps, "osqp", "closed", 400, MPCConfig(**session5, rescue_guess="shifted"))
     assert [(b["frame"], round(b["depth_m"], 2)) for b in bad["violating_frames"]] == [(12, 0.26)]
     good = B.run_mpc(eps, "osqp", "closed", 400, MPCConfig(**session5, rescue_guess="centre_line"))
@@ -90,3 +92,20 @@ def test_a_warm_start_far_outside_is_replaced_by_the_centre_line():
     assert [(b["frame"], round(b["depth_m"], 2), b["reference_depth_m"]) for b in bad["violating_frames"]] == [(31, 0.21, 0.0)]
     good = B.run_mpc(eps, "osqp", "closed", 400, MPCConfig())
     assert good["solves"] == 31 and good["violating_frames"] == []
+
+
+def test_no_braking_spiral_after_a_braking_fallback():
+    """A fresh collect's highway episode (seed 500 + 5 of a second collect, 24 frames): one frame's
+    footprint check brakes along the plan; shifted, that braking plan was the next frame's
+    linearisation point, around which the car has no lateral authority and the trust region holds
+    it to braking, so the next nine frames braked too (from 6.8 m/s to a standstill in a free
+    corridor). Linearised on the centre-line guess after a braking fallback
+    (MPCConfig.rewarm_after_brake), only the first frame brakes."""
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    import bench_mpc as B
+    eps = B.load_episodes(Path(__file__).resolve().parent / "data" / "brake_spiral_corridors")
+    spiral = B.run_mpc(eps, "osqp", "closed", 400, MPCConfig(rewarm_after_brake=False))
+    fixed = B.run_mpc(eps, "osqp", "closed", 400, MPCConfig())
+    assert spiral["solves"] == fixed["solves"] == 23
+    assert (spiral["braked_along_path"], fixed["braked_along_path"]) == (10, 1)
+    assert spiral["footprint_violations"] == fixed["footprint_violations"] == 0

@@ -1,0 +1,51 @@
+"""corridor_planner.kernels: the compiled inner loops agree with the numpy formulas they replace."""
+import numpy as np
+import pytest
+
+from corridor_planner import kernels
+from corridor_planner.mpc import EGO_LENGTH, _rk4_step, bicycle_step, linearize, linearize_fast, rollout
+
+
+@pytest.fixture(scope="module")
+def random_plans():
+    rng = np.random.default_rng(7)
+    out = []
+    for _ in range(50):
+        x0 = np.array([rng.normal(0, 1), rng.normal(0, 1), rng.normal(0, 0.5), rng.uniform(0, 25)])
+        U = np.stack([rng.uniform(-5, 5, 20), rng.uniform(-0.78, 0.78, 20)], 1)
+        out.append((x0, U))
+    return out
+
+
+def test_rollout_matches_the_numpy_rk4_step(random_plans):
+    for x0, U in random_plans:
+        X = rollout(x0, U, 0.15)
+        ref = [x0]
+        for u in U:
+            ref.append(bicycle_step(ref[-1], u, 0.15, EGO_LENGTH))
+        assert np.abs(X - np.array(ref)).max() < 1e-10
+        # bit-identical to the scalar Python step (same operations in the same order)
+        x = tuple(x0)
+        for k, (a, d) in enumerate(U):
+            x = _rk4_step(*x, a, d, 0.15, EGO_LENGTH)
+            assert tuple(X[k + 1]) == x
+
+
+def test_linearisation_matches_the_generic_one(random_plans):
+    for x0, U in random_plans:
+        X = rollout(x0, U, 0.15)[:-1]
+        A, B, F = linearize_fast(X, U, 0.15)
+        A2, B2, c2 = linearize(X, U, 0.15)
+        assert np.abs(A - A2).max() < 1e-12 and np.abs(B - B2).max() < 1e-12
+        assert np.abs(F - np.einsum("kij,kj->ki", A2, X) - np.einsum("kij,kj->ki", B2, U) - c2).max() < 1e-12
+
+
+def test_vertex_penetration_matches_broadcasting():
+    rng = np.random.default_rng(3)
+    X = np.stack([rng.uniform(-20, 20, 30), rng.uniform(-4, 4, 30), rng.normal(0, 0.6, 30)], 1)
+    V = rng.uniform(-6, 6, (12, 2))
+    c, s = np.cos(X[:, 2])[:, None], np.sin(X[:, 2])[:, None]
+    dx, dy = V[None, :, 0] - X[:, 0, None], V[None, :, 1] - X[:, 1, None]
+    ref = np.maximum(np.minimum(2.5 - np.abs(c * dx + s * dy), 1.0 - np.abs(-s * dx + c * dy)).max(1), 0.0)
+    assert np.array_equal(kernels.vertex_penetration(X, V, 5.0, 2.0), ref)
+    assert (ref > 0).any() and (ref == 0).any()
