@@ -114,8 +114,10 @@ class MPCConfig:
     # rescued plan's footprint is verified like every other (info["trust_relaxed"])
     rescue_without_trust: bool = True
     rescue_sqp_iters: int = 1  # SQP iterations of the rescue solve (within its budget)
-    # ADMM iterations of a warm solve's rescue (after a failed attempt; at most iter_budget_warm); 0: iter_budget_warm
-    rescue_iter_budget: int = 150
+    # ADMM iterations of a warm solve's rescue (after a failed attempt; at most iter_budget_warm); 0:
+    # iter_budget_warm. 150 (with retry_prim_res_max = 0.15) cut the recorded set's p99 from 4.9 to
+    # 4.6 ms, but left a car braking at a junction for 36 steps in closed loop: off
+    rescue_iter_budget: int = 0
     # the rescue's linearisation point: "centre_line" (the cold start's: along the corridor's centre
     # line at a speed it admits) or "shifted" (the warm start that failed). A warm start that brakes
     # hard is a poor point to linearise around once its trust region is gone (one SQP iteration
@@ -152,7 +154,9 @@ class MPCConfig:
     warm_duals: bool = True
     cost_scale: float = 1e-3  # the QP's objective is multiplied by this (OSQP's dual tolerance is absolute)
     max_iter_retries: int = 1  # a QP not converged at max_iter continues this many times more
-    retry_prim_res_max: float = 0.15  # ... only when its primal residual is at most this (nearly there)
+    # ... only when its primal residual is at most this (nearly there); 0: always. 0.15 together with
+    # rescue_iter_budget = 150 left a car braking at a junction for 36 steps in closed loop: off
+    retry_prim_res_max: float = 0.0
     accept_prim_res: float = 5e-2  # a solve stopped at max_iter is used when its primal residual is this small
     # real-time budget of one warm-started solve, in OSQP (ADMM) iterations summed over its QPs
     # (deterministic, unlike a wall-clock deadline; ~0.01 ms each here): a further SQP iteration,
@@ -1170,7 +1174,7 @@ class OsqpMPC:
         for _ in range(self.cfg.max_iter_retries):  # hard QP: keep iterating from where it stopped
             if res.info.status_val != 7 or res.info.prim_res <= self.cfg.accept_prim_res:
                 break
-            if res.info.prim_res > self.cfg.retry_prim_res_max:
+            if 0.0 < self.cfg.retry_prim_res_max < res.info.prim_res:
                 break  # far from converged: the caller's next attempt, not more of the same
             more = min(self.cfg.max_iter, cap - total)
             if more < self.cfg.budget_min_qp_iters:
@@ -1390,6 +1394,7 @@ class MPC:
         self._fail_soft = False  # the failed QP had no hard corridor rows
         self._guess_kind = "cold"  # the last solve's linearisation point: cold, warm or centre_line
         self._prev_braked = False  # the last result was a braking fallback
+        self._rewarm_now = cfg.rewarm_after_brake
         self._shifted: tuple | None = None  # the last shifted_guess (X, U) and whether it shifts a brake
         self._qp_gap = 0.0
         self._pending_shift = 0
@@ -1449,13 +1454,15 @@ class MPC:
     # ---- solve --------------------------------------------------------------------------------
     def solve(self, corridor: Corridor, speed: float, target_speed: float,
               u_prev=(0.0, 0.0), guess=None, iterations: int | None = None,
-              hard_stages: int | None = None) -> MPCResult:
+              hard_stages: int | None = None, rewarm_after_brake: bool | None = None) -> MPCResult:
         """Plan from the ego state (0, 0, 0, speed) inside `corridor`.
 
         guess: (X (T+1, 4), U (T, 2)) linearisation/initial point in this ego frame (e.g. from
         `shifted_guess`); None: cold start along the centre line. iterations: SQP iterations
         (OSQP) or outer iterations (CasADi); default cold/warm counts from the config.
+        rewarm_after_brake: this solve's MPCConfig.rewarm_after_brake (None: the config's).
         """
+        self._rewarm_now = self.cfg.rewarm_after_brake if rewarm_after_brake is None else bool(rewarm_after_brake)
         osqp_ms0 = getattr(self.impl, "osqp_ms", None)
         res = self._solve_safe(corridor, speed, target_speed, u_prev, guess, iterations, hard_stages)
         # wall time inside OSQP itself (matrix updates, warm start, ADMM) for this solve; None for CasADi
@@ -1548,7 +1555,7 @@ class MPC:
             n_it = cfg.sqp_iters_warm if self.backend == "osqp" else cfg.casadi_outer_warm
             if cfg.relinearize_on_rollout:
                 Xq, Uq = rollout_clamped(x0, Uq, cfg.dt, cfg.wheelbase_m)
-            after_brake = (cfg.rewarm_after_brake and self._shifted is not None and guess[0] is self._shifted[0]
+            after_brake = (self._rewarm_now and self._shifted is not None and guess[0] is self._shifted[0]
                            and self._shifted[2])
             if after_brake or cfg.rewarm_depth_m > 0:
                 Xq, Uq, guess_kind = self._choose_guess(cor, x0, vt, u_prev, stop, Xq, Uq, after_brake)

@@ -54,6 +54,12 @@ class PlannerConfig:
     selector: SelectorConfig = field(default_factory=SelectorConfig)
     mpc: MPCConfig = field(default_factory=MPCConfig)
     backend: str = "osqp"  # "osqp" (default) or "casadi" (reference)
+    # contexts in which a braking fallback is held: its shift stays the next solve's linearisation
+    # point (MPC.solve(rewarm_after_brake=False)), so the car keeps braking until a plan of the
+    # optimiser's own takes over, instead of restarting from the centre line. At junctions a brake
+    # is mostly crossing traffic that the samples show in some frames only: held, 5 collisions in
+    # 45 junction episodes against 8 restarted (seeds 9000-9009 and 9100-9104)
+    hold_brake_contexts: tuple[str, ...] = ("intersection",)
     # image-space width tolerance of the corridor repair: sections narrower than the car by at most
     # repair_px pixels' worth at their range (+ corridor.repair_max_deficit_m) are widened to the
     # car; sets corridor.repair_deficit_per_m = repair_px / f (f: the rig's focal length, px). 0: off
@@ -527,7 +533,8 @@ class CorridorPlanner:
             res = self.mpc._brake(np.array([0.0, 0.0, 0.0, v_plan]), self._u_prev, None, "no_corridor", t1)
             status = "fallback_brake"
         else:
-            res = self.mpc.solve(cor, v_plan, target, self._u_prev, guess)
+            res = self.mpc.solve(cor, v_plan, target, self._u_prev, guess,
+                                 rewarm_after_brake=False if context in self.cfg.hold_brake_contexts else None)
             status = res.status if sel.mode == "selected" or res.status.startswith("braking") else sel.mode
         timings["mpc"] = _ms(t1)
         # outputs

@@ -152,3 +152,21 @@ def test_random_contours_never_raise(rig):
         p = pl.plan_from_contours(c, int(rng.integers(0, 6)), speed=float(rng.uniform(0, 20)))
         assert p.states.shape[1] == 4 and np.all(np.isfinite(p.states))
         assert len(p.candidates) == 4
+
+
+def test_braking_fallbacks_are_held_only_in_the_hold_brake_contexts(rig, contours):
+    """PlannerConfig.hold_brake_contexts: at intersections the MPC keeps linearising a braking
+    fallback's shift (rewarm_after_brake=False for that solve); elsewhere, and without a context,
+    it uses the MPC's own setting (None)."""
+    pl = CorridorPlanner(rig)
+    seen = []
+    solve = pl.mpc.solve
+
+    def spy(*a, **k):
+        seen.append(k.get("rewarm_after_brake"))
+        return solve(*a, **k)
+
+    pl.mpc.solve = spy
+    for ctx in ("intersection", "multi_lane", None):
+        pl.plan_from_contours(contours, "go_straight", speed=8.0, context=ctx)
+    assert seen == [False, None, None]

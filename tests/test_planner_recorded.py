@@ -21,7 +21,7 @@ from corridor_planner import MPCConfig
 ROOT = Path(__file__).resolve().parents[1]
 DATA = Path(__file__).resolve().parent / "data" / "lane_change_corridors"
 RECORDED_WITH = dict(osqp_check_dualgap_warm=True, iter_budget_warm=300, rescue_guess="shifted", rewarm_depth_m=0.0,
-                     rewarm_after_brake=False, rescue_iter_budget=0, retry_prim_res_max=1e9)
+                     rewarm_after_brake=False, rescue_iter_budget=0, retry_prim_res_max=0.0)
 
 
 @pytest.fixture(scope="module")
@@ -72,7 +72,7 @@ def test_the_rescue_linearised_on_the_centre_line_stays_inside():
     import bench_mpc as B
     eps = B.load_episodes(Path(__file__).resolve().parent / "data" / "rescue_corridors")
     session5 = dict(osqp_check_dualgap_warm=True, iter_budget_warm=300, rewarm_after_brake=False, rescue_iter_budget=0,
-                    retry_prim_res_max=1e9)
+                    retry_prim_res_max=0.0)
     bad = B.run_mpc(eps, "osqp", "closed", 400, MPCConfig(**session5, rescue_guess="shifted"))
     assert [(b["frame"], round(b["depth_m"], 2)) for b in bad["violating_frames"]] == [(12, 0.26)]
     good = B.run_mpc(eps, "osqp", "closed", 400, MPCConfig(**session5, rescue_guess="centre_line"))
