@@ -181,3 +181,46 @@ def vertex_penetration(X: np.ndarray, V: np.ndarray, length: float, width: float
                 best = pen
         out[k] = best
     return out
+
+
+@numba.njit(cache=True)
+def brake_along_path(x0: np.ndarray, a0: float, d0: float, d_plan: np.ndarray, U_delta: np.ndarray, T: int,
+                     dt: float, a_min: float, jerk: float, rate: float, L: float):
+    """Braking as hard as allowed (a jerk-limited ramp from a0 to a_min, cut to stop exactly) while
+    steering as a planned path does at the same distance travelled (d_plan (T+1,): the plan's
+    cumulative distance per stage, U_delta (T,): its steering; rate-limited from d0)
+    -> (states (T+1, 4), controls (T, 2)); see `corridor_planner.mpc.brake_along_path`."""
+    Xb = np.empty((T + 1, 4))
+    Ub = np.zeros((T, 2))
+    Xb[0, 0], Xb[0, 1], Xb[0, 2], Xb[0, 3] = x0[0], x0[1], x0[2], max(0.0, x0[3])
+    a = a0
+    d_prev = d0
+    dist = 0.0
+    h2 = 0.5 * dt
+    h6 = dt / 6.0
+    for k in range(T):
+        a = max(a_min, a - jerk * dt)
+        v = Xb[k, 3]
+        ak = a if v + a * dt >= 0.0 else -v / dt
+        # the planned steering at this stage's mid distance (stage j covers d_plan[j]..d_plan[j+1])
+        d_mid = dist + 0.5 * max(0.0, v * dt + 0.5 * ak * dt * dt)
+        j = np.searchsorted(d_plan, d_mid, side="right") - 1
+        j = min(max(j, 0), T - 1)
+        dk = min(max(U_delta[j], d_prev - rate), d_prev + rate)
+        Ub[k, 0], Ub[k, 1] = ak, dk
+        px, py, psi = Xb[k, 0], Xb[k, 1], Xb[k, 2]
+        beta = math.atan(0.5 * math.tan(dk))
+        sb = math.sin(beta) * 2.0 / L
+        v1, p1 = v, psi
+        v2, p2 = v + h2 * ak, psi + h2 * v1 * sb
+        v3, p3 = v + h2 * ak, psi + h2 * v2 * sb
+        v4, p4 = v + dt * ak, psi + dt * v3 * sb
+        nx = px + h6 * (v1 * math.cos(p1 + beta) + 2 * v2 * math.cos(p2 + beta) + 2 * v3 * math.cos(p3 + beta)
+                        + v4 * math.cos(p4 + beta))
+        ny = py + h6 * (v1 * math.sin(p1 + beta) + 2 * v2 * math.sin(p2 + beta) + 2 * v3 * math.sin(p3 + beta)
+                        + v4 * math.sin(p4 + beta))
+        npsi = psi + h6 * sb * (v1 + 2 * v2 + 2 * v3 + v4)
+        Xb[k + 1, 0], Xb[k + 1, 1], Xb[k + 1, 2], Xb[k + 1, 3] = nx, ny, npsi, max(0.0, v + dt * ak)
+        dist += math.hypot(nx - px, ny - py)
+        d_prev = dk
+    return Xb, Ub

@@ -32,7 +32,7 @@ A failed or infeasible solve returns a braking trajectory with its status; solve
 """
 from __future__ import annotations
 
-import bisect
+import functools
 import math
 import time
 from dataclasses import asdict, dataclass, field
@@ -468,6 +468,22 @@ def admissible_speed(cor: Corridor, a_prev: float, cfg: MPCConfig, v_hi: float =
     return lo
 
 
+_SIX = np.arange(6.0)  # the curvature look-ahead's sample points, in fifths of its distance
+
+
+@functools.lru_cache(maxsize=16)
+def _body_points(lateral_points: tuple, front_points: tuple):
+    """(P (nP, 2), F (nF, 2), front points all at the centre?, body points B: P, then F unless
+    they are at the centre) of the config's point tuples, body frame m (built once per config)."""
+    P = np.asarray(lateral_points, dtype=np.float64)
+    F = np.asarray(front_points, dtype=np.float64)
+    f_is_c = bool(np.all(F == 0.0))  # front point(s) at the centre: the centre's projection
+    B = P if f_is_c else np.concatenate([P, F], 0)
+    for a in (P, F, B):
+        a.setflags(write=False)
+    return P, F, f_is_c, B
+
+
 def stage_data(cor: Corridor, X: np.ndarray, cfg: MPCConfig, target_speed: float,
                s_pts_guess: np.ndarray | None = None, stop: StopLine | None = None,
                tight: np.ndarray | None = None) -> StageData:
@@ -478,11 +494,8 @@ def stage_data(cor: Corridor, X: np.ndarray, cfg: MPCConfig, target_speed: float
     on the body points' lower / upper lateral bounds (footprint verification)."""
     T = cfg.horizon
     Xs = X[1:]
-    P = np.asarray(cfg.lateral_points, dtype=np.float64)
-    F = np.asarray(cfg.front_points, dtype=np.float64)
+    P, F, f_is_c, B = _body_points(cfg.lateral_points, cfg.front_points)
     nP, nF = len(P), len(F)
-    f_is_c = bool(np.all(F == 0.0))  # front point(s) at the centre: the centre's projection
-    B = P if f_is_c else np.concatenate([P, F], 0)  # body points (lateral, then front)
     c, s_ = np.cos(Xs[:, 2]), np.sin(Xs[:, 2])
     bx = Xs[:, 0, None] + c[:, None] * B[None, :, 0] - s_[:, None] * B[None, :, 1]  # (T, P+F)
     by = Xs[:, 1, None] + s_[:, None] * B[None, :, 0] + c[:, None] * B[None, :, 1]
@@ -534,7 +547,7 @@ def stage_data(cor: Corridor, X: np.ndarray, cfg: MPCConfig, target_speed: float
     v_cap = np.sqrt(2.0 * stop.a_cap * room)
     # curvature speed limit, looking ahead one second along the path
     ahead = max(1.0, float(X[0, 3])) * 1.0
-    look = (s_c[:, None] + np.linspace(0.0, ahead, 6)[None]).ravel()
+    look = (s_c[:, None] + (ahead / 5.0) * _SIX[None]).ravel()
     kmax = np.abs(np.interp(look, cor.s, cor.curvature)).reshape(T, 6).max(1)
     v_curv = np.sqrt(cfg.a_lat_max / np.maximum(kmax, 1e-6))
     v_ref = np.minimum(np.minimum(target_speed, v_curv), v_cap)
@@ -778,6 +791,7 @@ class LinearMPCQP:
         self._xs = NX * np.arange(1, T + 1)
         self._wdu = np.array([cfg.w_da, cfg.w_ddelta])
         self._wu = np.array([cfg.w_a, cfg.w_delta])
+        self._trust_cache: dict = {}
 
     def values_step(self, x0, u_prev, A, B, F, Xbar, Ubar, sd: StageData, hard_stages: int, trust=None,
                     rate_relax: tuple[int, float] | None = None):
@@ -800,7 +814,9 @@ class LinearMPCQP:
         e = nx_ * (Xs[:, 0] - sd.r[:, 0]) + ny_ * (Xs[:, 1] - sd.r[:, 1])
         ey = Xs[:, 2] - sd.yaw_ref
         ev = Xs[:, 3] - sd.v_ref
-        dU = np.diff(np.vstack([u_prev[None], Ubar]), axis=0)  # (T, 2) rates
+        dU = Ubar.copy()  # (T, 2) rates
+        dU[0] -= u_prev
+        dU[1:] -= Ubar[:-1]
         g = np.zeros(self.n)
         xs = self._xs
         g[xs] = wl * nx_ * e
@@ -812,8 +828,8 @@ class LinearMPCQP:
         g[self.off_u:self.off_sc] = gu.ravel()
         g[self.off_sc:self.off_sv] = cfg.rho_corridor
         g[self.off_sv:] = cfg.rho_speed
-        J = float(np.sum(w * (cfg.w_lat * e * e + cfg.w_yaw * ey * ey + cfg.w_v * ev * ev))
-                  + np.sum(self._wu * Ubar * Ubar) + np.sum(self._wdu * dU * dU))
+        J = float(w @ (cfg.w_lat * e * e + cfg.w_yaw * ey * ey + cfg.w_v * ev * ev)
+                  + ((Ubar * Ubar) @ self._wu).sum() + ((dU * dU) @ self._wdu).sum())
         # ---- constraint matrix
         Ax = self._Ax0.copy()
         Ax[self._ai_dynA] = -A.ravel()
@@ -827,9 +843,12 @@ class LinearMPCQP:
         dFy = cth[:, None] * Fb[None, :, 0] - sth[:, None] * Fb[None, :, 1]
         pnx, pny = sd.pt_n[..., 0], sd.pt_n[..., 1]
         ftx, fty = sd.fr_t[..., 0], sd.fr_t[..., 1]
-        Gp = np.stack([pnx, pny, pnx * dPx + pny * dPy], -1)  # (T, P, 3)
-        Gf = np.stack([ftx, fty, ftx * dFx + fty * dFy], -1)
-        Ax[self._ai_corr] = np.concatenate([Gp, Gp, Gf], 1).ravel()
+        nF = Fb.shape[0]
+        G = np.empty((T, 2 * nP + nF, 3))  # rows: lower, upper (both Gp), front (Gf)
+        G[:, :nP, 0], G[:, :nP, 1], G[:, :nP, 2] = pnx, pny, pnx * dPx + pny * dPy
+        G[:, nP:2 * nP] = G[:, :nP]
+        G[:, 2 * nP:, 0], G[:, 2 * nP:, 1], G[:, 2 * nP:, 2] = ftx, fty, ftx * dFx + fty * dFy
+        Ax[self._ai_corr] = G.ravel()
         # ---- bounds minus the rows' values at z_bar
         l = self._l0.copy()
         u = self._u0.copy()
@@ -838,7 +857,9 @@ class LinearMPCQP:
         ub = Ubar.ravel()
         lu, uu = self._umin, self._umax
         if trust is not None:
-            tr = np.tile(np.asarray(trust, dtype=np.float64), T)
+            tr = self._trust_cache.get(trust)
+            if tr is None:
+                tr = self._trust_cache[trust] = np.tile(np.asarray(trust, dtype=np.float64), T)
             lu = np.minimum(np.maximum(lu, ub - tr), uu)
             uu = np.maximum(np.minimum(uu, ub + tr), lu)
         l[self.row_inp] = lu - ub
@@ -989,32 +1010,14 @@ def brake_along_path(x0: np.ndarray, u_prev: np.ndarray, X: np.ndarray, U: np.nd
     kinematic bicycle the path depends on the steering per distance only, so the car follows the
     planned path and stops on it after its braking distance. Returns (states, controls)."""
     T, dt = cfg.horizon, cfg.dt
-    d_plan = np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(X[:, 0]), np.diff(X[:, 1])))]).tolist()
-    U_delta = np.asarray(U, dtype=np.float64)[:, 1].tolist()
-    Xb = np.empty((T + 1, NX))
-    Xb[0] = x0
-    Xb[0, 3] = max(0.0, Xb[0, 3])
-    Ub = np.zeros((T, NU))
-    a = float(np.clip(u_prev[0], cfg.a_min, cfg.a_max))
-    d_prev = float(np.clip(u_prev[1], -cfg.delta_max, cfg.delta_max))
-    dist = 0.0
-    rate = cfg.delta_rate_max * dt
-    for k in range(T):
-        a = max(cfg.a_min, a - cfg.jerk_max * dt)
-        v = Xb[k, 3]
-        ak = a if v + a * dt >= 0.0 else -v / dt
-        # the planned steering at this stage's mid distance (stage j of the plan covers
-        # d_plan[j]..d_plan[j+1])
-        d_mid = dist + 0.5 * max(0.0, v * dt + 0.5 * ak * dt * dt)
-        j = min(max(bisect.bisect_right(d_plan, d_mid) - 1, 0), T - 1)
-        dk = min(max(U_delta[j], d_prev - rate), d_prev + rate)
-        Ub[k] = (ak, dk)
-        x1 = _rk4_step(*Xb[k].tolist(), ak, dk, dt, cfg.wheelbase_m)
-        Xb[k + 1] = x1
-        Xb[k + 1, 3] = max(0.0, x1[3])
-        dist += math.hypot(x1[0] - Xb[k, 0], x1[1] - Xb[k, 1])
-        d_prev = dk
-    return Xb, Ub
+    d_plan = np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(X[:, 0]), np.diff(X[:, 1])))])
+    U_delta = np.ascontiguousarray(np.asarray(U, dtype=np.float64)[:, 1])
+    a0 = float(np.clip(u_prev[0], cfg.a_min, cfg.a_max))
+    d0 = float(np.clip(u_prev[1], -cfg.delta_max, cfg.delta_max))
+    # the scalar loop, compiled (corridor_planner.kernels)
+    return kernels.brake_along_path(np.asarray(x0, dtype=np.float64).reshape(NX), a0, d0, d_plan, U_delta, int(T),
+                                    float(dt), float(cfg.a_min), float(cfg.jerk_max), float(cfg.delta_rate_max * dt),
+                                    float(cfg.wheelbase_m))
 
 
 def braked_along(x0: np.ndarray, u_prev: np.ndarray, X: np.ndarray, U: np.ndarray, cor: Corridor,

@@ -49,3 +49,34 @@ def test_vertex_penetration_matches_broadcasting():
     ref = np.maximum(np.minimum(2.5 - np.abs(c * dx + s * dy), 1.0 - np.abs(-s * dx + c * dy)).max(1), 0.0)
     assert np.array_equal(kernels.vertex_penetration(X, V, 5.0, 2.0), ref)
     assert (ref > 0).any() and (ref == 0).any()
+
+
+def test_brake_along_path_matches_the_python_loop(random_plans):
+    """The compiled braking fallback equals the scalar-Python loop it replaces: jerk-limited ramp to
+    a_min (cut to stop exactly), steering as the plan does at the same distance, rate-limited."""
+    import bisect
+    import math
+
+    from corridor_planner.mpc import MPCConfig, brake_along_path
+    cfg = MPCConfig()
+    rng = np.random.default_rng(11)
+    for x0, U in random_plans:
+        X = rollout(x0, U, cfg.dt)
+        u_prev = rng.normal(0.0, [3.0, 0.4])
+        Xb, Ub = brake_along_path(x0, u_prev, X, U, cfg)
+        d_plan = np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(X[:, 0]), np.diff(X[:, 1])))]).tolist()
+        a = float(np.clip(u_prev[0], cfg.a_min, cfg.a_max))
+        d_prev = float(np.clip(u_prev[1], -cfg.delta_max, cfg.delta_max))
+        x, dist, rate = (x0[0], x0[1], x0[2], max(0.0, x0[3])), 0.0, cfg.delta_rate_max * cfg.dt
+        for k in range(cfg.horizon):
+            a = max(cfg.a_min, a - cfg.jerk_max * cfg.dt)
+            v = x[3]
+            ak = a if v + a * cfg.dt >= 0.0 else -v / cfg.dt
+            d_mid = dist + 0.5 * max(0.0, v * cfg.dt + 0.5 * ak * cfg.dt ** 2)
+            j = min(max(bisect.bisect_right(d_plan, d_mid) - 1, 0), cfg.horizon - 1)
+            dk = min(max(U[j, 1], d_prev - rate), d_prev + rate)
+            assert (Ub[k, 0], Ub[k, 1]) == (ak, dk)
+            x1 = _rk4_step(*x, ak, dk, cfg.dt, cfg.wheelbase_m)
+            dist += math.hypot(x1[0] - x[0], x1[1] - x[1])
+            x, d_prev = (x1[0], x1[1], x1[2], max(0.0, x1[3])), dk
+            assert tuple(Xb[k + 1]) == x
