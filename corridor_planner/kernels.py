@@ -20,7 +20,7 @@ import numba
 import numpy as np
 
 
-@numba.njit(cache=True)
+@numba.njit("float64[:, :](float64[:], float64[:, :], float64, float64)", cache=True)
 def rk4_rollout(x0: np.ndarray, U: np.ndarray, dt: float, L: float) -> np.ndarray:
     """x0 (4,) x, y, yaw, v; U (T, 2) a, delta -> states (T+1, 4), one RK4 step of dt per control."""
     T = U.shape[0]
@@ -48,7 +48,7 @@ def rk4_rollout(x0: np.ndarray, U: np.ndarray, dt: float, L: float) -> np.ndarra
     return X
 
 
-@numba.njit(cache=True)
+@numba.njit("Tuple((float64[:, :, :], float64[:, :, :], float64[:, :]))(float64[:, :], float64[:, :], float64, float64)", cache=True)
 def rk4_linearize(xbar: np.ndarray, ubar: np.ndarray, dt: float, L: float):
     """Jacobians of the RK4 step at (xbar (T, 4), ubar (T, 2)) -> (A (T, 4, 4), B (T, 4, 2),
     F (T, 4)) with F the step itself. Only yaw and speed enter the dynamics, so the stage
@@ -126,7 +126,8 @@ def rk4_linearize(xbar: np.ndarray, ubar: np.ndarray, dt: float, L: float):
     return A, B, F
 
 
-@numba.njit(cache=True)
+@numba.njit("Tuple((float64[:], float64[:]))(float64[:, :], float64[:], float64[:, :], float64[:], float64[:, :], "
+             "float64[:], float64[:], float64[:], int64, int64)", cache=True)
 def project_local(p: np.ndarray, s0: np.ndarray, C: np.ndarray, S: np.ndarray, D: np.ndarray,
                   L2s: np.ndarray, LOT: np.ndarray, HIT: np.ndarray, iters: int, k: int):
     """Foot points of p (N, 2) on the polyline C (S nodes, arc lengths S, segments D = diff(C),
@@ -162,7 +163,7 @@ def project_local(p: np.ndarray, s0: np.ndarray, C: np.ndarray, S: np.ndarray, D
     return s_out, e_out
 
 
-@numba.njit(cache=True)
+@numba.njit("float64[:](float64[:, :], float64[:, :], float64, float64)", cache=True)
 def vertex_penetration(X: np.ndarray, V: np.ndarray, length: float, width: float) -> np.ndarray:
     """For each state (x, y, yaw) of X (K, >=3): how deep (m) the deepest point of V (M, 2) lies
     inside the length x width rectangle centred there (distance to its boundary; 0 when none is
@@ -183,7 +184,8 @@ def vertex_penetration(X: np.ndarray, V: np.ndarray, length: float, width: float
     return out
 
 
-@numba.njit(cache=True)
+@numba.njit("Tuple((float64[:, :], float64[:, :]))(float64[:], float64, float64, float64[:], float64[:], int64, float64, "
+             "float64, float64, float64, float64)", cache=True)
 def brake_along_path(x0: np.ndarray, a0: float, d0: float, d_plan: np.ndarray, U_delta: np.ndarray, T: int,
                      dt: float, a_min: float, jerk: float, rate: float, L: float):
     """Braking as hard as allowed (a jerk-limited ramp from a0 to a_min, cut to stop exactly) while
