@@ -36,6 +36,7 @@ import math
 import sys
 from dataclasses import asdict, dataclass
 
+import numba
 import numpy as np
 
 from perception.camera import CameraRig
@@ -238,6 +239,34 @@ def classify_manoeuvre(centre: np.ndarray, context: str | None = None,
 
 # ----------------------------------------------------------------------------------------------
 # centre-line geometry (shared with corridor_planner.corridor)
+@numba.njit("Tuple((float64, float64, boolean))(float64[:], float64[:], float64[:], float64[:], float64, float64, "
+            "float64, float64, float64)", cache=True)
+def _cast_line(ax, ay, bx, by, ox, oy, nx, ny, max_t):
+    """One line o + t n against the edges (a, b): the nearest crossings below / above t = 0
+    (clipped to +-max_t) and whether o is inside; `Caster.__call__`'s loop, compiled (the
+    centre-line march casts ~25 lines per corridor). Elementary arithmetic only, in the order of
+    the numpy formulation, so the results are the same to the bit."""
+    tp, tm = np.inf, -np.inf
+    n_pos = 0
+    nn = nx * nx + ny * ny
+    for i in range(ax.shape[0]):
+        da = nx * (ay[i] - oy) - ny * (ax[i] - ox)
+        db = nx * (by[i] - oy) - ny * (bx[i] - ox)
+        if (da > 0.0) == (db > 0.0):
+            continue
+        u = da / (da - db)
+        px = ax[i] + u * (bx[i] - ax[i]) - ox
+        py = ay[i] + u * (by[i] - ay[i]) - oy
+        th = (px * nx + py * ny) / nn
+        if th > 0:
+            n_pos += 1
+            if th < tp:
+                tp = th
+        elif th > tm:
+            tm = th
+    return max(tm, -max_t), min(tp, max_t), (n_pos % 2) == 1
+
+
 class Caster:
     """Casts single lines o + t n against a polygon's edges (a, b) (prepared once).
 
@@ -246,27 +275,14 @@ class Caster:
     through a vertex)."""
 
     def __init__(self, a: np.ndarray, b: np.ndarray):
-        self.ax, self.ay = a[:, 0].copy(), a[:, 1].copy()
-        self.bx, self.by = b[:, 0].copy(), b[:, 1].copy()
+        self.ax, self.ay = np.ascontiguousarray(a[:, 0], dtype=np.float64), np.ascontiguousarray(a[:, 1], dtype=np.float64)
+        self.bx, self.by = np.ascontiguousarray(b[:, 0], dtype=np.float64), np.ascontiguousarray(b[:, 1], dtype=np.float64)
 
     def __call__(self, o: np.ndarray, n: np.ndarray, max_t: float):
         """-> (t_minus, t_plus, inside): the nearest crossings below/above t = 0 (clipped to
         +-max_t) and whether o is inside (odd number of crossings for t > 0)."""
-        nx, ny = float(n[0]), float(n[1])
-        ox, oy = float(o[0]), float(o[1])
-        da = nx * (self.ay - oy) - ny * (self.ax - ox)
-        db = nx * (self.by - oy) - ny * (self.bx - ox)
-        hit = (da > 0.0) != (db > 0.0)
-        da, db = da[hit], db[hit]
-        u = da / (da - db)
-        px = self.ax[hit] + u * (self.bx[hit] - self.ax[hit]) - ox
-        py = self.ay[hit] + u * (self.by[hit] - self.ay[hit]) - oy
-        th = (px * nx + py * ny) / (nx * nx + ny * ny)
-        pos = th[th > 0]
-        neg = th[th <= 0]
-        tp = min(float(pos.min()), max_t) if len(pos) else max_t
-        tm = max(float(neg.max()), -max_t) if len(neg) else -max_t
-        return tm, tp, (len(pos) % 2) == 1
+        return _cast_line(self.ax, self.ay, self.bx, self.by, float(o[0]), float(o[1]), float(n[0]), float(n[1]),
+                          float(max_t))
 
 
 def smooth_polyline(pts: np.ndarray, window: int) -> np.ndarray:
