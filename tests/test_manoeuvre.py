@@ -202,3 +202,27 @@ def test_width_repair_runs_past_the_ego_box_corner():
     assert np.any(np.abs(cor.s - 2.5) < 1e-9)
     # the bend (x > 8) was widened beyond its raw width by the curve allowance
     assert cor.polygon.area > _step_polygon().area + 1.0
+
+
+def test_the_compiled_single_line_cast_equals_the_vectorised_one():
+    """`Caster` (compiled, one line at a time: the centre-line march) and `cast_cross_sections`
+    (numpy, many lines: the corridor's sections) apply the same rule with the same arithmetic, so
+    they agree to the bit, on random rings and on lines through vertices of a 0.5 m grid."""
+    from perception.manoeuvre import Caster, cast_cross_sections
+
+    rng = np.random.default_rng(4)
+    for trial in range(60):
+        ring = rng.uniform(-10, 10, (int(rng.integers(4, 40)), 2))
+        if trial % 2:
+            ring = np.round(ring * 2) / 2
+        a, b = ring, np.roll(ring, -1, axis=0)
+        o = rng.uniform(-10, 10, (30, 2))
+        if trial % 3 == 0:
+            o = np.round(o * 2) / 2
+        h = rng.uniform(-np.pi, np.pi, 30)
+        n = np.stack([-np.sin(h), np.cos(h)], 1)
+        lo, hi, ins = cast_cross_sections(a, b, o, n, 25.0)
+        cast = Caster(a, b)
+        for i in range(30):
+            tm, tp, inside = cast(o[i], n[i], 25.0)
+            assert (tm, tp, inside) == (lo[i], hi[i], bool(ins[i]))
