@@ -20,6 +20,27 @@ import numba
 import numpy as np
 
 
+@numba.njit("UniTuple(float64, 4)(float64, float64, float64, float64, float64, float64, float64, float64)",
+            cache=True)
+def rk4_step(px: float, py: float, psi: float, v: float, a: float, d: float, dt: float, L: float):
+    """One RK4 step of dt from (px, py, psi, v) under (a, delta) -> the next (px, py, psi, v)."""
+    beta = math.atan(0.5 * math.tan(d))
+    sb = math.sin(beta) * 2.0 / L
+    h2 = 0.5 * dt
+    h6 = dt / 6.0
+    # k1..k4 (x, y, psi, v); the position terms depend on psi and v only
+    v1, p1 = v, psi
+    v2, p2 = v + h2 * a, psi + h2 * v1 * sb
+    v3, p3 = v + h2 * a, psi + h2 * v2 * sb
+    v4, p4 = v + dt * a, psi + dt * v3 * sb
+    px += h6 * (v1 * math.cos(p1 + beta) + 2 * v2 * math.cos(p2 + beta) + 2 * v3 * math.cos(p3 + beta)
+                + v4 * math.cos(p4 + beta))
+    py += h6 * (v1 * math.sin(p1 + beta) + 2 * v2 * math.sin(p2 + beta) + 2 * v3 * math.sin(p3 + beta)
+                + v4 * math.sin(p4 + beta))
+    psi += h6 * sb * (v1 + 2 * v2 + 2 * v3 + v4)
+    return px, py, psi, v + dt * a
+
+
 @numba.njit("float64[:, :](float64[:], float64[:, :], float64, float64)", cache=True)
 def rk4_rollout(x0: np.ndarray, U: np.ndarray, dt: float, L: float) -> np.ndarray:
     """x0 (4,) x, y, yaw, v; U (T, 2) a, delta -> states (T+1, 4), one RK4 step of dt per control."""
@@ -27,23 +48,8 @@ def rk4_rollout(x0: np.ndarray, U: np.ndarray, dt: float, L: float) -> np.ndarra
     X = np.empty((T + 1, 4))
     px, py, psi, v = x0[0], x0[1], x0[2], x0[3]
     X[0, 0], X[0, 1], X[0, 2], X[0, 3] = px, py, psi, v
-    h2 = 0.5 * dt
-    h6 = dt / 6.0
     for k in range(T):
-        a, d = U[k, 0], U[k, 1]
-        beta = math.atan(0.5 * math.tan(d))
-        sb = math.sin(beta) * 2.0 / L
-        # k1..k4 (x, y, psi, v); the position terms depend on psi and v only
-        v1, p1 = v, psi
-        v2, p2 = v + h2 * a, psi + h2 * v1 * sb
-        v3, p3 = v + h2 * a, psi + h2 * v2 * sb
-        v4, p4 = v + dt * a, psi + dt * v3 * sb
-        px += h6 * (v1 * math.cos(p1 + beta) + 2 * v2 * math.cos(p2 + beta) + 2 * v3 * math.cos(p3 + beta)
-                    + v4 * math.cos(p4 + beta))
-        py += h6 * (v1 * math.sin(p1 + beta) + 2 * v2 * math.sin(p2 + beta) + 2 * v3 * math.sin(p3 + beta)
-                    + v4 * math.sin(p4 + beta))
-        psi += h6 * sb * (v1 + 2 * v2 + 2 * v3 + v4)
-        v = v + dt * a
+        px, py, psi, v = rk4_step(px, py, psi, v, U[k, 0], U[k, 1], dt, L)
         X[k + 1, 0], X[k + 1, 1], X[k + 1, 2], X[k + 1, 3] = px, py, psi, v
     return X
 
@@ -198,8 +204,6 @@ def brake_along_path(x0: np.ndarray, a0: float, d0: float, d_plan: np.ndarray, U
     a = a0
     d_prev = d0
     dist = 0.0
-    h2 = 0.5 * dt
-    h6 = dt / 6.0
     for k in range(T):
         a = max(a_min, a - jerk * dt)
         v = Xb[k, 3]
@@ -210,19 +214,9 @@ def brake_along_path(x0: np.ndarray, a0: float, d0: float, d_plan: np.ndarray, U
         j = min(max(j, 0), T - 1)
         dk = min(max(U_delta[j], d_prev - rate), d_prev + rate)
         Ub[k, 0], Ub[k, 1] = ak, dk
-        px, py, psi = Xb[k, 0], Xb[k, 1], Xb[k, 2]
-        beta = math.atan(0.5 * math.tan(dk))
-        sb = math.sin(beta) * 2.0 / L
-        v1, p1 = v, psi
-        v2, p2 = v + h2 * ak, psi + h2 * v1 * sb
-        v3, p3 = v + h2 * ak, psi + h2 * v2 * sb
-        v4, p4 = v + dt * ak, psi + dt * v3 * sb
-        nx = px + h6 * (v1 * math.cos(p1 + beta) + 2 * v2 * math.cos(p2 + beta) + 2 * v3 * math.cos(p3 + beta)
-                        + v4 * math.cos(p4 + beta))
-        ny = py + h6 * (v1 * math.sin(p1 + beta) + 2 * v2 * math.sin(p2 + beta) + 2 * v3 * math.sin(p3 + beta)
-                        + v4 * math.sin(p4 + beta))
-        npsi = psi + h6 * sb * (v1 + 2 * v2 + 2 * v3 + v4)
-        Xb[k + 1, 0], Xb[k + 1, 1], Xb[k + 1, 2], Xb[k + 1, 3] = nx, ny, npsi, max(0.0, v + dt * ak)
+        px, py = Xb[k, 0], Xb[k, 1]
+        nx, ny, npsi, nv = rk4_step(px, py, Xb[k, 2], v, ak, dk, dt, L)
+        Xb[k + 1, 0], Xb[k + 1, 1], Xb[k + 1, 2], Xb[k + 1, 3] = nx, ny, npsi, max(0.0, nv)
         dist += math.hypot(nx - px, ny - py)
         d_prev = dk
     return Xb, Ub

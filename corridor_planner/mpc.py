@@ -197,28 +197,9 @@ def bicycle_step(x: np.ndarray, u: np.ndarray, dt: float, L: float = EGO_LENGTH)
     return x + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
 
 
-def _rk4_step(px: float, py: float, psi: float, v: float, a: float, d: float, dt: float,
-              L: float) -> tuple[float, float, float, float]:
-    """bicycle_step in scalar maths (x, y m; psi rad; v m/s; a m/s^2; delta rad): the rollouts
-    run every solve, and numpy's per-call overhead dominates on 4-vectors."""
-    beta = math.atan(0.5 * math.tan(d))
-    sb = math.sin(beta) * 2.0 / L
-    h2 = 0.5 * dt
-    # k1..k4 (x, y, psi, v); the position terms depend on psi and v only
-    v1, p1 = v, psi
-    v2, p2 = v + h2 * a, psi + h2 * v1 * sb
-    v3, p3 = v + h2 * a, psi + h2 * v2 * sb
-    v4, p4 = v + dt * a, psi + dt * v3 * sb
-    cos, sin, h6 = math.cos, math.sin, dt / 6.0
-    px += h6 * (v1 * cos(p1 + beta) + 2 * v2 * cos(p2 + beta) + 2 * v3 * cos(p3 + beta) + v4 * cos(p4 + beta))
-    py += h6 * (v1 * sin(p1 + beta) + 2 * v2 * sin(p2 + beta) + 2 * v3 * sin(p3 + beta) + v4 * sin(p4 + beta))
-    psi += h6 * sb * (v1 + 2 * v2 + 2 * v3 + v4)
-    return px, py, psi, v + dt * a
-
-
 def rollout(x0: np.ndarray, controls: np.ndarray, dt: float, L: float = EGO_LENGTH) -> np.ndarray:
-    """x0 (4,), controls (T, 2) -> states (T+1, 4) with the RK4 discretisation (compiled:
-    this runs every SQP iteration; `_rk4_step` is the same step in Python)."""
+    """x0 (4,), controls (T, 2) -> states (T+1, 4) with the RK4 discretisation of bicycle_step
+    (compiled, `kernels.rk4_step`: this runs every SQP iteration)."""
     return kernels.rk4_rollout(np.asarray(x0, dtype=np.float64).reshape(NX),
                                np.ascontiguousarray(controls, dtype=np.float64).reshape(-1, NU), float(dt), float(L))
 
@@ -339,33 +320,34 @@ def footprint_violation(states: np.ndarray, polygon, length: float = EGO_LENGTH,
     poly = polygon if isinstance(polygon, shapely.Geometry) else shapely.Polygon(np.asarray(polygon))
     X = np.asarray(states, dtype=np.float64).reshape(-1, np.shape(states)[-1])
     K = len(X)
-    depth = np.zeros(K)
     if K == 0:
-        return depth
+        return np.zeros(0)
     if poly.is_empty:
         return np.full(K, np.inf)
-    corners = footprint_corners(X, length, width).reshape(-1, 2)
-    shapely.prepare(poly)
-    out = ~shapely.intersects_xy(poly, corners[:, 0], corners[:, 1])
-    if out.any():
-        d = np.zeros(len(corners))
-        d[out] = shapely.distance(shapely.points(corners[out]), poly)
-        depth = d.reshape(K, 4).max(1)
+    depth = _corner_depths(X, poly, length, width)
     V = shapely.get_coordinates(poly)  # every ring's vertices
     pen = kernels.vertex_penetration(np.ascontiguousarray(X[:, :3]), np.ascontiguousarray(V), float(length), float(width))
     return np.maximum(depth, pen)
+
+
+def _corner_depths(X: np.ndarray, poly, length: float, width: float) -> np.ndarray:
+    """(K,) the largest distance (m) of each state's footprint corner outside poly (0: all four in):
+    one point-in-polygon query for all corners, distances only for those outside."""
+    corners = footprint_corners(X, length, width).reshape(-1, 2)
+    shapely.prepare(poly)
+    out = ~shapely.intersects_xy(poly, corners[:, 0], corners[:, 1])
+    d = np.zeros(len(corners))
+    if out.any():
+        d[out] = shapely.distance(shapely.points(corners[out]), poly)
+    return d.reshape(len(X), 4).max(1)
 
 
 def corner_depth(states: np.ndarray, polygon, length: float = EGO_LENGTH, width: float = EGO_WIDTH) -> float:
     """The largest distance (m) of a footprint corner outside `polygon` over all states (K, >=3),
     polygon frame: part (a) of `footprint_violation` alone, a quarter of its cost (a screen for
     guesses metres outside, not a footprint check)."""
-    corners = footprint_corners(np.asarray(states, dtype=np.float64), length, width).reshape(-1, 2)
-    shapely.prepare(polygon)
-    out = ~shapely.intersects_xy(polygon, corners[:, 0], corners[:, 1])
-    if not out.any():
-        return 0.0
-    return float(shapely.distance(shapely.points(corners[out]), polygon).max())
+    X = np.asarray(states, dtype=np.float64)
+    return float(_corner_depths(X, polygon, length, width).max()) if len(X) else 0.0
 
 
 # ----------------------------------------------------------------------------------------------
@@ -1395,9 +1377,7 @@ class MPC:
         self._prev: tuple[np.ndarray, np.ndarray, np.ndarray | None] | None = None  # X, U, z
         self._fail_status = ""
         self._fail_soft = False  # the failed QP had no hard corridor rows
-        self._guess_kind = "cold"  # the last solve's linearisation point: cold, warm or centre_line
         self._prev_braked = False  # the last result was a braking fallback
-        self._rewarm_now = cfg.rewarm_after_brake
         self._shifted: tuple | None = None  # the last shifted_guess (X, U) and whether it shifts a brake
         self._qp_gap = 0.0
         self._pending_shift = 0
@@ -1465,14 +1445,15 @@ class MPC:
         (OSQP) or outer iterations (CasADi); default cold/warm counts from the config.
         rewarm_after_brake: this solve's MPCConfig.rewarm_after_brake (None: the config's).
         """
-        self._rewarm_now = self.cfg.rewarm_after_brake if rewarm_after_brake is None else bool(rewarm_after_brake)
+        rewarm = self.cfg.rewarm_after_brake if rewarm_after_brake is None else bool(rewarm_after_brake)
         osqp_ms0 = getattr(self.impl, "osqp_ms", None)
-        res = self._solve_safe(corridor, speed, target_speed, u_prev, guess, iterations, hard_stages)
+        res = self._solve_safe(corridor, speed, target_speed, u_prev, guess, iterations, hard_stages, rewarm)
         # wall time inside OSQP itself (matrix updates, warm start, ADMM) for this solve; None for CasADi
         res.info["osqp_ms"] = None if osqp_ms0 is None else float(self.impl.osqp_ms - osqp_ms0)
         return res
 
-    def _solve_safe(self, corridor, speed, target_speed, u_prev, guess, iterations, hard_stages) -> MPCResult:
+    def _solve_safe(self, corridor, speed, target_speed, u_prev, guess, iterations, hard_stages,
+                    rewarm: bool) -> MPCResult:
         t0 = time.perf_counter()
         cfg = self.cfg
         if guess is None:
@@ -1501,7 +1482,8 @@ class MPC:
                 if not trust and guess is not None and cfg.rescue_guess == "centre_line":
                     stop = stop_line(corridor, float(x0[3]), float(u_prev[0]), cfg)
                     g = initial_guess(x0, corridor, cfg, float(target_speed), stop)
-                res = self._solve(corridor, x0, float(target_speed), u_prev, g, its, h, t0, trust_region=trust)
+                res = self._solve(corridor, x0, float(target_speed), u_prev, g, its, h, t0, trust_region=trust,
+                                  rewarm=rewarm)
                 if res is not None:
                     if k > 0:
                         if res.status == "ok":
@@ -1544,7 +1526,8 @@ class MPC:
         return MPCResult(X, U, self.times(), False, f"braking:{reason}", self.backend,
                          solve_ms=(time.perf_counter() - t0) * 1e3, footprint_depth=depth, solver_status=reason)
 
-    def _solve(self, cor, x0, vt, u_prev, guess, iterations, hard, t0, trust_region: bool = True):
+    def _solve(self, cor, x0, vt, u_prev, guess, iterations, hard, t0, trust_region: bool = True,
+               rewarm: bool = True):
         cfg = self.cfg
         stop = stop_line(cor, float(x0[3]), float(u_prev[0]), cfg)
         guess_kind = "cold" if guess is None else "warm"
@@ -1558,12 +1541,11 @@ class MPC:
             n_it = cfg.sqp_iters_warm if self.backend == "osqp" else cfg.casadi_outer_warm
             if cfg.relinearize_on_rollout:
                 Xq, Uq = rollout_clamped(x0, Uq, cfg.dt, cfg.wheelbase_m)
-            after_brake = (self._rewarm_now and self._shifted is not None and guess[0] is self._shifted[0]
+            after_brake = (rewarm and self._shifted is not None and guess[0] is self._shifted[0]
                            and self._shifted[2])
             if after_brake or cfg.rewarm_depth_m > 0:
                 Xq, Uq, guess_kind = self._choose_guess(cor, x0, vt, u_prev, stop, Xq, Uq, after_brake)
         Xq[0] = x0
-        self._guess_kind = guess_kind
         if iterations is not None:
             n_it = max(1, int(iterations))
         st = _SQPState(cor=cor, x0=x0, vt=vt, u_prev=u_prev, hard=hard, stop=stop, cold=guess is None,
@@ -1655,7 +1637,7 @@ class MPC:
                          solver_status=st.status, qp_states=st.Xz.copy(),
                          info={"hard_stages": 0 if st.relaxed else hard, "hard_relaxed": st.relaxed,
                                "qp_rollout_gap_m": self._qp_gap, "stop_line_m": st.stop.s_front,
-                               "overrun": stop.overrun, "corridor_stop_m": stop.s_nominal, "guess": self._guess_kind,
+                               "overrun": stop.overrun, "corridor_stop_m": stop.s_nominal, "guess": guess_kind,
                                "verify_iterations": n_verify, "verify_stop_m": verify_stop,
                                "budget_spent": st.budget_spent, "budget_overrun": st.budget_overrun,
                                "braked_along_path": verify_stop is not None,

@@ -426,6 +426,18 @@ def ground_polygon(contour: np.ndarray, rig: CameraRig, max_range_m: float = 60.
     return g
 
 
+@numba.njit("Tuple((float64[:], float64[:], boolean[:]))(float64[:], float64[:], float64[:], float64[:], "
+            "float64[:, :], float64[:, :], float64)", cache=True)
+def _cast_lines(ax, ay, bx, by, origins, normals, max_t):
+    S = origins.shape[0]
+    tm, tp = np.empty(S), np.empty(S)
+    inside = np.empty(S, dtype=np.bool_)
+    for i in range(S):
+        tm[i], tp[i], inside[i] = _cast_line(ax, ay, bx, by, origins[i, 0], origins[i, 1], normals[i, 0],
+                                             normals[i, 1], max_t)
+    return tm, tp, inside
+
+
 def cast_cross_sections(a: np.ndarray, b: np.ndarray, origins: np.ndarray, normals: np.ndarray,
                         max_t: float = 1e3) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Intersect lines o + t n with the edges (a, b) of a polygon.
@@ -439,22 +451,11 @@ def cast_cross_sections(a: np.ndarray, b: np.ndarray, origins: np.ndarray, norma
     agree: a line through a vertex (a cross-section through the corner of the ego's box, say)
     counts one crossing there where the boundary passes through and none or two where it only
     touches, never a spurious odd or even count from rounding an edge parameter near 0 or 1.
+    The same compiled cast as `Caster`, one line after another.
     """
-    o = origins[:, None, :]
-    n = normals[:, None, :]
-    da = n[..., 0] * (a[None, :, 1] - o[..., 1]) - n[..., 1] * (a[None, :, 0] - o[..., 0])
-    db = n[..., 0] * (b[None, :, 1] - o[..., 1]) - n[..., 1] * (b[None, :, 0] - o[..., 0])
-    hit = (da > 0.0) != (db > 0.0)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        u = np.where(hit, da / (da - db), 0.0)
-    e = (b - a)[None]
-    px = a[None, :, 0] + u * e[..., 0] - o[..., 0]
-    py = a[None, :, 1] + u * e[..., 1] - o[..., 1]
-    t = (px * n[..., 0] + py * n[..., 1]) / (n[..., 0] ** 2 + n[..., 1] ** 2)
-    tp = np.where(hit & (t > 0), t, np.inf).min(1)
-    tm = np.where(hit & (t <= 0), t, -np.inf).max(1)
-    inside = (np.count_nonzero(hit & (t > 0), axis=1) % 2) == 1
-    return np.clip(tm, -max_t, 0.0), np.clip(tp, 0.0, max_t), inside
+    c = Caster(a, b)
+    return _cast_lines(c.ax, c.ay, c.bx, c.by, np.ascontiguousarray(origins, dtype=np.float64).reshape(-1, 2),
+                       np.ascontiguousarray(normals, dtype=np.float64).reshape(-1, 2), float(max_t))
 
 
 def centre_line(polygon_ego, cfg: ManoeuvreConfig = ManoeuvreConfig()) -> np.ndarray:

@@ -1,9 +1,27 @@
 """corridor_planner.kernels: the compiled inner loops agree with the numpy formulas they replace."""
+import math
+
 import numpy as np
 import pytest
 
 from corridor_planner import kernels
-from corridor_planner.mpc import EGO_LENGTH, _rk4_step, bicycle_step, linearize, linearize_fast, rollout
+from corridor_planner.mpc import EGO_LENGTH, bicycle_step, linearize, linearize_fast, rollout
+
+
+def _rk4_step(px, py, psi, v, a, d, dt, L):
+    """The reference: bicycle_step in scalar Python maths, in the kernels' order of operations."""
+    beta = math.atan(0.5 * math.tan(d))
+    sb = math.sin(beta) * 2.0 / L
+    h2 = 0.5 * dt
+    v1, p1 = v, psi
+    v2, p2 = v + h2 * a, psi + h2 * v1 * sb
+    v3, p3 = v + h2 * a, psi + h2 * v2 * sb
+    v4, p4 = v + dt * a, psi + dt * v3 * sb
+    cos, sin, h6 = math.cos, math.sin, dt / 6.0
+    px += h6 * (v1 * cos(p1 + beta) + 2 * v2 * cos(p2 + beta) + 2 * v3 * cos(p3 + beta) + v4 * cos(p4 + beta))
+    py += h6 * (v1 * sin(p1 + beta) + 2 * v2 * sin(p2 + beta) + 2 * v3 * sin(p3 + beta) + v4 * sin(p4 + beta))
+    psi += h6 * sb * (v1 + 2 * v2 + 2 * v3 + v4)
+    return px, py, psi, v + dt * a
 
 
 @pytest.fixture(scope="module")
@@ -55,7 +73,6 @@ def test_brake_along_path_matches_the_python_loop(random_plans):
     """The compiled braking fallback equals the scalar-Python loop it replaces: jerk-limited ramp to
     a_min (cut to stop exactly), steering as the plan does at the same distance, rate-limited."""
     import bisect
-    import math
 
     from corridor_planner.mpc import MPCConfig, brake_along_path
     cfg = MPCConfig()
