@@ -226,6 +226,19 @@ class Corridor:
         i = np.minimum(np.maximum(np.searchsorted(self.s, sc, side="right") - 1, 0), len(self.s) - 2)
         return M[i] + (sc - self.s[i])[:, None] * D[i]
 
+    def segments(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The centre line's segments as `kernels.project_local` takes them (cached): D (S-1, 2)
+        = diff(centre) m, their squared lengths, and the foot parameter's limits per segment
+        (0..1, the end segments open: beyond the ends along the end tangents)."""
+        segs = self.__dict__.get("_seg_cache")
+        if segs is None:
+            D = np.diff(self.centre, axis=0)
+            lo_t = np.zeros(len(D))
+            hi_t = np.ones(len(D))
+            lo_t[0], hi_t[-1] = -np.inf, np.inf  # beyond the ends: along the end tangents
+            segs = self.__dict__["_seg_cache"] = (D, np.maximum((D * D).sum(1), 1e-12), lo_t, hi_t)
+        return segs
+
     def project_local(self, points: np.ndarray, s0: np.ndarray, iters: int = 24,
                       k: int = 4) -> tuple[np.ndarray, np.ndarray]:
         """Like `project`, from an estimate s0 (N,) of each point's arc length: the foot point is
@@ -235,14 +248,7 @@ class Corridor:
         tangents."""
         p = np.asarray(points, dtype=np.float64).reshape(-1, 2)
         C, S = self.centre, self.s
-        segs = self.__dict__.get("_seg_cache")
-        if segs is None:
-            D = np.diff(C, axis=0)
-            lo_t = np.zeros(len(D))
-            hi_t = np.ones(len(D))
-            lo_t[0], hi_t[-1] = -np.inf, np.inf  # beyond the ends: along the end tangents
-            segs = self.__dict__["_seg_cache"] = (D, np.maximum((D * D).sum(1), 1e-12), lo_t, hi_t)
-        D, L2s, LOT, HIT = segs
+        D, L2s, LOT, HIT = self.segments()
         s0 = np.asarray(s0, dtype=np.float64).reshape(-1)
         # the search per point, compiled (corridor_planner.kernels): it runs every SQP iteration
         return kernels.project_local(np.ascontiguousarray(p), np.ascontiguousarray(s0), C, S, D, L2s, LOT, HIT,

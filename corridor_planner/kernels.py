@@ -220,3 +220,251 @@ def brake_along_path(x0: np.ndarray, a0: float, d0: float, d_plan: np.ndarray, U
         dist += math.hypot(nx - px, ny - py)
         d_prev = dk
     return Xb, Ub
+
+
+@numba.njit("void(float64[:, :], Array(float64, 2, 'A', readonly=True), int64, int64, boolean, float64[:, :], "
+            "float64[:, :], float64[:], float64[:, :], float64[:], float64[:], float64[:], "
+            "float64[:, :], float64[:, :], float64[:], float64[:], float64[:], "
+            "float64, float64, float64, float64, float64, float64, float64, float64, float64, float64[:, :, :], "
+            "float64[:, :], float64[:, :], float64[:], float64[:], float64[:], float64[:], "
+            "float64[:, :, :], float64[:, :], float64[:, :], float64[:, :], float64[:, :], float64[:, :], "
+            "float64[:, :, :], float64[:, :], float64[:, :], float64[:, :])", cache=True)
+def stage_geometry(X, B, nP, nF, f_is_c, est,
+                   C, S, D, L2s, LOT, HIT,
+                   M, DM, lo_w, hi_w, curv,
+                   s_pass, s_stop, a_cap, half_length, L, delta_max, target_speed, a_lat_max, margin, tight,
+                   out_r, out_n, out_s, out_yaw, out_vref, out_vcap,
+                   out_ptn, out_nr, out_lo, out_hi, out_lo_hard, out_hi_hard,
+                   out_ft, out_foff, out_g0, out_sall):
+    """The corridor geometry of the stages of a guess (`corridor_planner.mpc.stage_data`, whose
+    docstring has the meaning of every output), in one pass: X (T+1, 4) the guess (ego frame, m,
+    rad, m/s); B (nB, 2) body points (body frame m: the nP lateral points, then the nF front
+    points unless f_is_c, they are at the centre); est (T, 1 + nB) starting estimates of the
+    centre's and body points' arc lengths; C, S, D, L2s, LOT, HIT the centre line as
+    `project_local` takes it; M (S, 6), DM (S-1, 6) the fields of `Corridor.interp_fields`; lo_w,
+    hi_w the windowed lateral bounds; curv the curvature samples; tight (T, nP, 2) extra margins
+    or shape (0, 0, 0) for none. Writes the out_* arrays (T rows each; out_sall (T, 1 + nP + nF))."""
+    T = X.shape[0] - 1
+    nB = B.shape[0]
+    nS = S.shape[0]
+    npt = 1 + nB
+    # projections of the centre and the body points (the local search of project_local)
+    q = np.empty((T * npt, 2))
+    bx = np.empty((T, nP + nF))
+    by = np.empty((T, nP + nF))
+    for k in range(T):
+        xk, yk, c, s = X[k + 1, 0], X[k + 1, 1], math.cos(X[k + 1, 2]), math.sin(X[k + 1, 2])
+        q[k * npt, 0], q[k * npt, 1] = xk, yk
+        for b in range(nB):
+            px = xk + c * B[b, 0] - s * B[b, 1]
+            py = yk + s * B[b, 0] + c * B[b, 1]
+            bx[k, b], by[k, b] = px, py
+            q[k * npt + 1 + b, 0], q[k * npt + 1 + b, 1] = px, py
+        if f_is_c:
+            for f in range(nF):
+                bx[k, nP + f], by[k, nP + f] = xk, yk
+    s_q, _ = project_local(q, est.ravel().copy(), C, S, D, L2s, LOT, HIT, 24, 4)
+    for k in range(T):
+        out_sall[k, 0] = s_q[k * npt]
+        for b in range(nB):
+            out_sall[k, 1 + b] = s_q[k * npt + 1 + b]
+        if f_is_c:
+            for f in range(nF):
+                out_sall[k, 1 + nP + f] = s_q[k * npt]
+    sb_max = math.sin(math.atan(0.5 * math.tan(delta_max)))
+    ahead = max(1.0, X[0, 3]) * 1.0
+    s0, s1 = S[0], S[nS - 1]
+    fv = np.empty(6)
+    for k in range(T):
+        for j in range(1 + nP + nF):
+            # interp_fields: the six fields at the clamped arc length
+            sc = min(max(out_sall[k, j], s0), s1)
+            i = np.searchsorted(S, sc, side="right") - 1
+            i = min(max(i, 0), nS - 2)
+            ds = sc - S[i]
+            for f in range(6):
+                fv[f] = M[i, f] + ds * DM[i, f]
+            if j == 0:
+                out_r[k, 0], out_r[k, 1] = fv[0], fv[1]
+                out_n[k, 0], out_n[k, 1] = -math.sin(fv[2]), math.cos(fv[2])
+                out_s[k] = out_sall[k, 0]
+                out_yaw[k] = fv[2] - math.asin(min(max(fv[3] * L / 2, -sb_max), sb_max))
+            elif j <= nP:
+                p = j - 1
+                pnx, pny = -math.sin(fv[2]), math.cos(fv[2])
+                out_ptn[k, p, 0], out_ptn[k, p, 1] = pnx, pny
+                nr = pnx * fv[0] + pny * fv[1]
+                out_nr[k, p] = nr
+                out_g0[k, p] = pnx * bx[k, p] + pny * by[k, p] - nr
+                # the tightest of the two windowed sections around the (passable) arc length
+                sb = min(max(min(out_sall[k, j], s_pass), s0), s1)
+                i2 = np.searchsorted(S, sb, side="right") - 1
+                i2 = min(max(i2, 0), nS - 1)
+                j2 = min(i2 + 1, nS - 1)
+                lo = max(lo_w[i2], lo_w[j2])
+                hi = min(hi_w[i2], hi_w[j2])
+                if tight.shape[0] > 0:
+                    lo, hi = lo + tight[k, p, 0], hi - tight[k, p, 1]
+                    if lo > hi:
+                        mid = 0.5 * (lo + hi)
+                        lo, hi = mid, mid
+                out_lo_hard[k, p], out_hi_hard[k, p] = lo, hi
+                out_lo[k, p], out_hi[k, p] = lo + margin, hi - margin
+            else:
+                f = j - 1 - nP
+                ftx, fty = math.cos(fv[2]), math.sin(fv[2])
+                out_ft[k, f, 0], out_ft[k, f, 1] = ftx, fty
+                out_foff[k, f] = out_sall[k, j] - (ftx * bx[k, nP + f] + fty * by[k, nP + f])
+        s_c = out_sall[k, 0]
+        room = max(0.0, s_stop - half_length - s_c)
+        vcap = math.sqrt(2.0 * a_cap * room)
+        out_vcap[k] = vcap
+        # curvature speed limit, looking ahead one second along the path (np.interp semantics)
+        kmax = 0.0
+        for m in range(6):
+            x = s_c + (ahead / 5.0) * m
+            kk = abs(np.interp(x, S, curv))
+            if kk > kmax:
+                kmax = kk
+        v_curv = math.sqrt(a_lat_max / max(kmax, 1e-6))
+        out_vref[k] = min(min(target_speed, v_curv), vcap)
+
+
+@numba.njit("float64(float64[:], float64[:], float64[:, :, :], float64[:, :, :], float64[:, :], float64[:, :], float64[:, :], "
+            "float64[:, :], float64[:, :], float64[:], float64[:], float64[:], float64[:, :, :], float64[:, :], "
+            "float64[:, :], float64[:, :], float64[:, :], float64[:, :], float64[:, :, :], float64[:, :], float64, "
+            "int64, float64, float64, int64, float64, "
+            "float64[:], float64[:], int64[:], int64[:], int64[:], float64[:], int64[:], int64[:], int64[:], "
+            "float64[:], float64[:], float64[:], float64[:], float64[:], float64[:], "
+            "Array(float64, 2, 'A', readonly=True), Array(float64, 2, 'A', readonly=True), float64[:], float64[:], "
+            "float64, float64, float64, float64, float64, float64, float64, float64, float64, "
+            "int64, int64, int64, int64, int64, int64, int64, int64, int64, int64, "
+            "float64[:], float64[:], float64[:], float64[:], float64[:])", cache=True)
+def qp_step_values(x0, u_prev, A, B, F, Xbar, Ubar,
+                   r, n, yaw_ref, v_ref, v_cap, pt_n, pt_nr, pt_lo, pt_hi, pt_lo_hard, pt_hi_hard, fr_t, fr_off, s_stop,
+                   hard_stages, trust_a, trust_d, relax_stages, relax,
+                   w, Px0, pi_xx, pi_xy, pi_yy, Ax0, ai_dynA, ai_dynB, ai_corr,
+                   l0, u0, umin, umax, lr, ur, Pb, Fb, stop_off, wdu,
+                   w_lat, w_yaw, w_v, w_a, w_delta, rho_corridor, rho_speed, v_max, cs,
+                   row_dyn, row_inp, row_rate, row_cap, row_corr, row_slack, off_u, off_sc, off_sv, nz,
+                   Px, g, Ax, l, u):
+    """The step-form QP data at z_bar = (Xbar, Ubar, 0, 0) (`LinearMPCQP.values_step`, whose
+    docstring has the problem): fills Px, g (scaled cost gradient), Ax, l, u in the structure's
+    CSC / row order and returns the unscaled cost at z_bar. trust_a < 0: no trust region;
+    relax_stages > 0: the first relax_stages' rate limits times relax. Units: the ego frame (m,
+    rad, m/s, m/s^2)."""
+    T = Ubar.shape[0]
+    nP = Pb.shape[0]
+    nF = Fb.shape[0]
+    per = 2 * nP + nF
+    inf = np.inf
+    Px[:] = Px0
+    Ax[:] = Ax0
+    l[:] = l0
+    u[:] = u0
+    g[:] = 0.0
+    J1 = 0.0
+    for k in range(T):
+        xk, yk, hk, vk = Xbar[k + 1, 0], Xbar[k + 1, 1], Xbar[k + 1, 2], Xbar[k + 1, 3]
+        nx, ny = n[k, 0], n[k, 1]
+        wl = 2.0 * w_lat * w[k]
+        Px[pi_xx[k]] = cs * wl * nx * nx
+        Px[pi_xy[k]] = cs * wl * nx * ny
+        Px[pi_yy[k]] = cs * wl * ny * ny
+        e = nx * (xk - r[k, 0]) + ny * (yk - r[k, 1])
+        ey = hk - yaw_ref[k]
+        ev = vk - v_ref[k]
+        xs = 4 * (k + 1)
+        g[xs] = wl * nx * e
+        g[xs + 1] = wl * ny * e
+        g[xs + 2] = 2.0 * w_yaw * w[k] * ey
+        g[xs + 3] = 2.0 * w_v * w[k] * ev
+        J1 += w[k] * (w_lat * e * e + w_yaw * ey * ey + w_v * ev * ev)
+    # controls: size and rate terms
+    J2 = 0.0
+    for k in range(T):
+        for j in range(2):
+            ub = Ubar[k, j]
+            du = ub - (u_prev[j] if k == 0 else Ubar[k - 1, j])
+            wu = w_a if j == 0 else w_delta
+            gk = 2.0 * wu * ub + 2.0 * wdu[j] * du
+            if k < T - 1:
+                du1 = Ubar[k + 1, j] - ub
+                gk -= 2.0 * wdu[j] * du1
+            g[off_u + 2 * k + j] = gk
+            J2 += ub * ub * wu + du * du * wdu[j]
+    for k in range(T):
+        g[off_sc + k] = rho_corridor
+        g[off_sv + k] = rho_speed
+    for i in range(nz):
+        g[i] *= cs
+    # the constraint matrix: dynamics, corridor rows
+    for k in range(T):
+        for i in range(4):
+            for j in range(4):
+                Ax[ai_dynA[16 * k + 4 * i + j]] = -A[k, i, j]
+            for j in range(2):
+                Ax[ai_dynB[8 * k + 2 * i + j]] = -B[k, i, j]
+    for k in range(T):
+        hk = Xbar[k + 1, 2]
+        cth, sth = math.cos(hk), math.sin(hk)
+        xk, yk = Xbar[k + 1, 0], Xbar[k + 1, 1]
+        hard = k < hard_stages
+        base = row_corr + per * k
+        for p in range(nP):
+            pnx, pny = pt_n[k, p, 0], pt_n[k, p, 1]
+            dPx = -sth * Pb[p, 0] - cth * Pb[p, 1]
+            dPy = cth * Pb[p, 0] - sth * Pb[p, 1]
+            gy = pnx * dPx + pny * dPy
+            for half in range(2):
+                o = 3 * (per * k + half * nP + p)
+                Ax[ai_corr[o]], Ax[ai_corr[o + 1]], Ax[ai_corr[o + 2]] = pnx, pny, gy
+            cPx = xk + cth * Pb[p, 0] - sth * Pb[p, 1]
+            cPy = yk + sth * Pb[p, 0] + cth * Pb[p, 1]
+            g0 = pnx * cPx + pny * cPy - pt_nr[k, p]
+            lo = pt_lo_hard[k, p] if hard else pt_lo[k, p]
+            hi = pt_hi_hard[k, p] if hard else pt_hi[k, p]
+            l[base + p] = lo - g0
+            u[base + p] = inf
+            l[base + nP + p] = -inf
+            u[base + nP + p] = hi - g0
+        for f in range(nF):
+            ftx, fty = fr_t[k, f, 0], fr_t[k, f, 1]
+            dFx = -sth * Fb[f, 0] - cth * Fb[f, 1]
+            dFy = cth * Fb[f, 0] - sth * Fb[f, 1]
+            o = 3 * (per * k + 2 * nP + f)
+            Ax[ai_corr[o]], Ax[ai_corr[o + 1]], Ax[ai_corr[o + 2]] = ftx, fty, ftx * dFx + fty * dFy
+            cFx = xk + cth * Fb[f, 0] - sth * Fb[f, 1]
+            cFy = yk + sth * Fb[f, 0] + cth * Fb[f, 1]
+            h0 = fr_off[k, f] + ftx * cFx + fty * cFy
+            l[base + 2 * nP + f] = -inf
+            u[base + 2 * nP + f] = s_stop - stop_off[f] - h0
+    # bounds minus the rows' values at z_bar
+    for i in range(4):
+        l[i] = u[i] = x0[i] - Xbar[0, i]
+    for k in range(T):
+        for i in range(4):
+            l[row_dyn + 4 * k + i] = u[row_dyn + 4 * k + i] = F[k, i] - Xbar[k + 1, i]
+    for k in range(T):
+        for j in range(2):
+            q = 2 * k + j
+            ub = Ubar[k, j]
+            lu, uu = umin[q], umax[q]
+            if trust_a >= 0.0:
+                tr = trust_a if j == 0 else trust_d
+                lu = min(max(lu, ub - tr), uu)
+                uu = max(min(uu, ub + tr), lu)
+            l[row_inp + q] = lu - ub
+            u[row_inp + q] = uu - ub
+            rv = ub - (u_prev[j] if k == 0 else Ubar[k - 1, j])
+            lrq, urq = lr[q], ur[q]
+            if k < relax_stages:
+                lrq, urq = lrq * relax, urq * relax
+            l[row_rate + q] = lrq - rv
+            u[row_rate + q] = urq - rv
+        vb = Xbar[k + 1, 3]
+        l[row_cap + k] = -vb
+        u[row_cap + k] = min(v_cap[k], v_max) - vb
+    for k in range(min(hard_stages, T)):
+        u[row_slack + k] = 0.0
+    return J1 + J2

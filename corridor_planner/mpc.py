@@ -385,18 +385,6 @@ class StageData:
         return float(max(0.0, np.max(self.pt_lo_hard[:k] - g), np.max(g - self.pt_hi_hard[:k])))  # (T, P) projections, for the next guess's search window
 
 
-def _conservative_bounds(cor: Corridor, s: np.ndarray, window_m: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
-    """lo/hi at arc lengths s: the tightest section within +-window_m (and at least the two
-    neighbouring samples), so that the boundary between the constrained body points is respected."""
-    lo_w, hi_w = cor.windowed_bounds(window_m)
-    sc = np.clip(s, cor.s[0], cor.s[-1])
-    i = np.clip(np.searchsorted(cor.s, sc, side="right") - 1, 0, len(cor.s) - 1)
-    j = np.minimum(i + 1, len(cor.s) - 1)
-    lo = np.maximum(lo_w[i], lo_w[j])
-    hi = np.minimum(hi_w[i], hi_w[j])
-    return lo, hi
-
-
 @dataclass(frozen=True)
 class StopLine:
     """Where the front bumper must stop (arc length along the centre line, m) and the deceleration
@@ -450,9 +438,6 @@ def admissible_speed(cor: Corridor, a_prev: float, cfg: MPCConfig, v_hi: float =
     return lo
 
 
-_SIX = np.arange(6.0)  # the curvature look-ahead's sample points, in fifths of its distance
-
-
 @functools.lru_cache(maxsize=16)
 def _body_points(lateral_points: tuple, front_points: tuple):
     """(P (nP, 2), F (nF, 2), front points all at the centre?, body points B: P, then F unless
@@ -469,85 +454,52 @@ def _body_points(lateral_points: tuple, front_points: tuple):
 def stage_data(cor: Corridor, X: np.ndarray, cfg: MPCConfig, target_speed: float,
                s_pts_guess: np.ndarray | None = None, stop: StopLine | None = None,
                tight: np.ndarray | None = None) -> StageData:
-    """Assign the corridor geometry to the stages of the guess X (T+1, 4).
+    """Assign the corridor geometry to the stages of the guess X (T+1, 4) (ego frame: m, rad, m/s).
 
-    s_pts_guess: the previous assignment's `s_all` (T, 1+P+F) as the starting estimate of the
-    projections (None: the guess's own path length for the centre). tight (T, P, 2): extra margins
-    on the body points' lower / upper lateral bounds (footprint verification)."""
+    Per stage k = 1..T: the vehicle centre and the body points are projected onto the centre line
+    (a local search from the previous assignment `s_pts_guess` (T, 1+P+F), its `s_all`, or else
+    from the guess's own path length); at the centre's projection the reference point, normal,
+    yaw (heading minus the steady-state slip for the curvature) and speed (the target, the
+    curvature limit a second ahead and the stop-line cap, whichever is least); at each lateral
+    body point's projection its normal and lateral bounds (the tightest windowed section there,
+    and never past the last passable section), at each front point's the tangent and progress
+    offset. tight (T, P, 2): extra margins on the body points' lower / upper lateral bounds
+    (footprint verification). The arithmetic runs in one compiled pass (`kernels.stage_geometry`)."""
     T = cfg.horizon
-    Xs = X[1:]
+    X = np.asarray(X, dtype=np.float64)
     P, F, f_is_c, B = _body_points(cfg.lateral_points, cfg.front_points)
-    nP, nF = len(P), len(F)
-    c, s_ = np.cos(Xs[:, 2]), np.sin(Xs[:, 2])
-    bx = Xs[:, 0, None] + c[:, None] * B[None, :, 0] - s_[:, None] * B[None, :, 1]  # (T, P+F)
-    by = Xs[:, 1, None] + s_[:, None] * B[None, :, 0] + c[:, None] * B[None, :, 1]
-    nB = len(B)
-    # centre and body points in one local projection, from the previous assignment or else from
-    # the guess's own path length from the ego (the centre line starts at the ego), plus each body
-    # point's offset along the car
+    nP, nF, nB = len(P), len(F), len(B)
     if s_pts_guess is not None and np.shape(s_pts_guess) == (T, 1 + nP + nF):
         est = s_pts_guess[:, :1 + nB]
     else:
         s_est = np.cumsum(np.hypot(np.diff(X[:, 0]), np.diff(X[:, 1])))
         est = np.concatenate([s_est[:, None], s_est[:, None] + B[None, :, 0]], 1)
-    q = np.empty((T, 1 + nB, 2))
-    q[:, 0] = Xs[:, :2]
-    q[:, 1:, 0], q[:, 1:, 1] = bx, by
-    s_q, _ = cor.project_local(q.reshape(-1, 2), np.ravel(est))
-    s_q = s_q.reshape(T, 1 + nB)
-    s_c, s_b = s_q[:, 0], s_q[:, 1:]
-    if f_is_c:
-        s_b = np.concatenate([s_b, np.repeat(s_c[:, None], nF, 1)], 1)
-        bx = np.concatenate([bx, np.repeat(Xs[:, 0, None], nF, 1)], 1)
-        by = np.concatenate([by, np.repeat(Xs[:, 1, None], nF, 1)], 1)
-    s_all = np.concatenate([s_c[:, None], s_b], 1)
-    f_all = cor.interp_fields(s_all.ravel()).reshape(T, 1 + nP + nF, 6)
-    fc = f_all[:, 0]
-    kappa = fc[:, 3]
-    yaw_ref = fc[:, 2] - slip_for_curvature(kappa, cfg.wheelbase_m, cfg.delta_max)
-    nrm = np.stack([-np.sin(fc[:, 2]), np.cos(fc[:, 2])], 1)
-    # lateral body points: normals and centre points at their projections
-    fp = f_all[:, 1:1 + nP]
-    hp = fp[..., 2]
-    pnx, pny = -np.sin(hp), np.cos(hp)
-    sp_ = s_all[:, 1:1 + nP]
+    if stop is None:
+        stop = stop_line(cor, float(X[0, 3]), 0.0, cfg)
+    lo_w, hi_w = cor.windowed_bounds(cfg.bound_window_m)
+    M, DM = cor.fields()
+    D, L2s, LOT, HIT = cor.segments()
     # beyond the last passable section (the usable length) the corridor is too narrow or unknown:
     # points there (an overrun) keep the bounds of the last passable section
     s_pass = max(cor.s[0], min(cor.usable_length, cor.length) - 1e-6)
-    lo, hi = _conservative_bounds(cor, np.minimum(sp_.ravel(), s_pass), cfg.bound_window_m)
-    nr = pnx * fp[..., 0] + pny * fp[..., 1]
-    g0 = pnx * bx[:, :nP] + pny * by[:, :nP] - nr
-    # front points: progress along the centre line; beyond the ends it continues along the end
-    # tangent: progress = off + t . c
-    hf = f_all[:, 1 + nP:, 2]
-    ftx, fty = np.cos(hf), np.sin(hf)
-    foff = s_all[:, 1 + nP:] - (ftx * bx[:, nP:] + fty * by[:, nP:])
-    if stop is None:
-        stop = stop_line(cor, float(X[0, 3]), 0.0, cfg)
-    s_stop = stop.s_front
-    room = np.maximum(0.0, s_stop - cfg.length_m / 2 - s_c)
-    v_cap = np.sqrt(2.0 * stop.a_cap * room)
-    # curvature speed limit, looking ahead one second along the path
-    ahead = max(1.0, float(X[0, 3])) * 1.0
-    look = (s_c[:, None] + (ahead / 5.0) * _SIX[None]).ravel()
-    kmax = np.abs(np.interp(look, cor.s, cor.curvature)).reshape(T, 6).max(1)
-    v_curv = np.sqrt(cfg.a_lat_max / np.maximum(kmax, 1e-6))
-    v_ref = np.minimum(np.minimum(target_speed, v_curv), v_cap)
-    m = cfg.lat_margin_m
-    lo = lo.reshape(T, nP)
-    hi = hi.reshape(T, nP)
-    if tight is not None:
-        lo, hi = lo + tight[..., 0], hi - tight[..., 1]
-        mid = 0.5 * (lo + hi)
-        cross = lo > hi
-        lo, hi = np.where(cross, mid, lo), np.where(cross, mid, hi)
-    return StageData(
-        r=fc[:, :2].copy(), n=nrm, s=s_c, yaw_ref=yaw_ref, v_ref=v_ref, v_cap=v_cap,
-        pt_n=np.stack([pnx, pny], -1), pt_nr=nr,
-        pt_lo=lo + m, pt_hi=hi - m,
-        pt_lo_hard=lo, pt_hi_hard=hi,
-        fr_t=np.stack([ftx, fty], -1), fr_off=foff, s_stop=s_stop,
-        s_pts=sp_, pt_g0=g0, s_all=s_all)
+    e = np.empty
+    r, n, ptn, ft = e((T, 2)), e((T, 2)), e((T, nP, 2)), e((T, nF, 2))
+    s_c, yaw, vref, vcap = e(T), e(T), e(T), e(T)
+    nr, lo, hi, lo_h, hi_h, g0 = e((T, nP)), e((T, nP)), e((T, nP)), e((T, nP)), e((T, nP)), e((T, nP))
+    foff, s_all = e((T, nF)), e((T, 1 + nP + nF))
+    kernels.stage_geometry(
+        X, B, nP, nF, f_is_c, np.ascontiguousarray(est, dtype=np.float64),
+        cor.centre, cor.s, D, L2s, LOT, HIT, M, DM, lo_w, hi_w, cor.curvature,
+        float(s_pass), float(stop.s_front), float(stop.a_cap), cfg.length_m / 2, cfg.wheelbase_m, cfg.delta_max,
+        float(target_speed), cfg.a_lat_max, cfg.lat_margin_m,
+        _NO_TIGHT if tight is None else np.asarray(tight, dtype=np.float64),
+        r, n, s_c, yaw, vref, vcap, ptn, nr, lo, hi, lo_h, hi_h, ft, foff, g0, s_all)
+    return StageData(r=r, n=n, s=s_c, yaw_ref=yaw, v_ref=vref, v_cap=vcap, pt_n=ptn, pt_nr=nr,
+                     pt_lo=lo, pt_hi=hi, pt_lo_hard=lo_h, pt_hi_hard=hi_h, fr_t=ft, fr_off=foff,
+                     s_stop=stop.s_front, s_pts=s_all[:, 1:1 + nP], pt_g0=g0, s_all=s_all)
+
+
+_NO_TIGHT = np.zeros((0, 0, 0))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -765,15 +717,12 @@ class LinearMPCQP:
         l0[self.row_slack] = 0.0
         u0[self.row_slack] = inf
         self._l0, self._u0 = l0, u0
-        self._corr_inf_l = np.full((T, nP + nF), -inf)
-        self._corr_inf_u = np.full((T, nP), inf)
         self._Pb = np.asarray(cfg.lateral_points, dtype=np.float64)
         self._Fb = np.asarray(cfg.front_points, dtype=np.float64)
+        self._Pb.setflags(write=False)
+        self._Fb.setflags(write=False)
         self._stop_off = cfg.length_m / 2 - self._Fb[:, 0]
-        self._xs = NX * np.arange(1, T + 1)
         self._wdu = np.array([cfg.w_da, cfg.w_ddelta])
-        self._wu = np.array([cfg.w_a, cfg.w_delta])
-        self._trust_cache: dict = {}
 
     def values_step(self, x0, u_prev, A, B, F, Xbar, Ubar, sd: StageData, hard_stages: int, trust=None,
                     rate_relax: tuple[int, float] | None = None):
@@ -781,100 +730,26 @@ class LinearMPCQP:
         -> (Px, q, Ax, l, u, J_bar) for min 1/2 dz'P dz + q'dz s.t. l <= A dz <= u, where q is
         the cost gradient at z_bar and l, u the bounds minus the rows' values at z_bar (all
         scaled by cost_scale where the cost enters), J_bar the unscaled absolute cost at z_bar.
-        F: the RK4 steps at (Xbar[:-1], Ubar) (linearize_fast)."""
-        cfg, T, nP = self.cfg, self.T, self.nP
-        cs = cfg.cost_scale
-        w = self._w
-        Xs = Xbar[1:]
-        # ---- cost: P (position block), gradient and value at z_bar
-        nx_, ny_ = sd.n[:, 0], sd.n[:, 1]
-        wl = 2.0 * cfg.w_lat * w
-        Px = self._Px0.copy()
-        Px[self._pi_xx] = cs * wl * nx_ * nx_
-        Px[self._pi_xy] = cs * wl * nx_ * ny_
-        Px[self._pi_yy] = cs * wl * ny_ * ny_
-        e = nx_ * (Xs[:, 0] - sd.r[:, 0]) + ny_ * (Xs[:, 1] - sd.r[:, 1])
-        ey = Xs[:, 2] - sd.yaw_ref
-        ev = Xs[:, 3] - sd.v_ref
-        dU = Ubar.copy()  # (T, 2) rates
-        dU[0] -= u_prev
-        dU[1:] -= Ubar[:-1]
-        g = np.zeros(self.n)
-        xs = self._xs
-        g[xs] = wl * nx_ * e
-        g[xs + 1] = wl * ny_ * e
-        g[xs + 2] = 2.0 * cfg.w_yaw * w * ey
-        g[xs + 3] = 2.0 * cfg.w_v * w * ev
-        gu = 2.0 * self._wu * Ubar + 2.0 * self._wdu * dU
-        gu[:-1] -= 2.0 * self._wdu * dU[1:]
-        g[self.off_u:self.off_sc] = gu.ravel()
-        g[self.off_sc:self.off_sv] = cfg.rho_corridor
-        g[self.off_sv:] = cfg.rho_speed
-        J = float(w @ (cfg.w_lat * e * e + cfg.w_yaw * ey * ey + cfg.w_v * ev * ev)
-                  + ((Ubar * Ubar) @ self._wu).sum() + ((dU * dU) @ self._wdu).sum())
-        # ---- constraint matrix
-        Ax = self._Ax0.copy()
-        Ax[self._ai_dynA] = -A.ravel()
-        Ax[self._ai_dynB] = -B.ravel()
-        cth, sth = np.cos(Xs[:, 2]), np.sin(Xs[:, 2])
-        Pb, Fb = self._Pb, self._Fb
-        # d c / d yaw of body point b: (-sin b_x - cos b_y, cos b_x - sin b_y)
-        dPx = -sth[:, None] * Pb[None, :, 0] - cth[:, None] * Pb[None, :, 1]
-        dPy = cth[:, None] * Pb[None, :, 0] - sth[:, None] * Pb[None, :, 1]
-        dFx = -sth[:, None] * Fb[None, :, 0] - cth[:, None] * Fb[None, :, 1]
-        dFy = cth[:, None] * Fb[None, :, 0] - sth[:, None] * Fb[None, :, 1]
-        pnx, pny = sd.pt_n[..., 0], sd.pt_n[..., 1]
-        ftx, fty = sd.fr_t[..., 0], sd.fr_t[..., 1]
-        nF = Fb.shape[0]
-        G = np.empty((T, 2 * nP + nF, 3))  # rows: lower, upper (both Gp), front (Gf)
-        G[:, :nP, 0], G[:, :nP, 1], G[:, :nP, 2] = pnx, pny, pnx * dPx + pny * dPy
-        G[:, nP:2 * nP] = G[:, :nP]
-        G[:, 2 * nP:, 0], G[:, 2 * nP:, 1], G[:, 2 * nP:, 2] = ftx, fty, ftx * dFx + fty * dFy
-        Ax[self._ai_corr] = G.ravel()
-        # ---- bounds minus the rows' values at z_bar
-        l = self._l0.copy()
-        u = self._u0.copy()
-        l[self.row_init] = u[self.row_init] = x0 - Xbar[0]
-        l[self.row_dyn] = u[self.row_dyn] = (F - Xs).ravel()
-        ub = Ubar.ravel()
-        lu, uu = self._umin, self._umax
-        if trust is not None:
-            tr = self._trust_cache.get(trust)
-            if tr is None:
-                tr = self._trust_cache[trust] = np.tile(np.asarray(trust, dtype=np.float64), T)
-            lu = np.minimum(np.maximum(lu, ub - tr), uu)
-            uu = np.maximum(np.minimum(uu, ub + tr), lu)
-        l[self.row_inp] = lu - ub
-        u[self.row_inp] = uu - ub
-        rv = dU.ravel()  # row values: u_0 - 0 for the first row pair (its bound holds u_prev)
-        rv0 = rv.copy()
-        rv0[:NU] = ub[:NU] - u_prev  # row 0 is u_0 itself, bounded by u_prev +- rate
-        lr, ur = self._lr, self._ur
-        if rate_relax is not None:  # (stages, factor): wider rate limits for the first stages
-            lr, ur = lr.copy(), ur.copy()
-            m = NU * min(int(rate_relax[0]), T)
-            lr[:m] *= rate_relax[1]
-            ur[:m] *= rate_relax[1]
-        l[self.row_rate] = lr - rv0
-        u[self.row_rate] = ur - rv0
-        vb = Xs[:, 3]
-        l[self.row_cap] = -vb
-        u[self.row_cap] = np.minimum(sd.v_cap, cfg.v_max) - vb
-        hard = (np.arange(T) < hard_stages)[:, None]
-        lo = np.where(hard, sd.pt_lo_hard, sd.pt_lo)
-        hi = np.where(hard, sd.pt_hi_hard, sd.pt_hi)
-        # lateral offsets and progress at z_bar
-        cPx = Xs[:, 0, None] + cth[:, None] * Pb[None, :, 0] - sth[:, None] * Pb[None, :, 1]
-        cPy = Xs[:, 1, None] + sth[:, None] * Pb[None, :, 0] + cth[:, None] * Pb[None, :, 1]
-        g0 = pnx * cPx + pny * cPy - sd.pt_nr
-        cFx = Xs[:, 0, None] + cth[:, None] * Fb[None, :, 0] - sth[:, None] * Fb[None, :, 1]
-        cFy = Xs[:, 1, None] + sth[:, None] * Fb[None, :, 0] + cth[:, None] * Fb[None, :, 1]
-        h0 = sd.fr_off + ftx * cFx + fty * cFy
-        l[self.row_corr] = np.concatenate([lo - g0, self._corr_inf_l], 1).ravel()
-        u[self.row_corr] = np.concatenate([self._corr_inf_u, hi - g0, sd.s_stop - self._stop_off[None] - h0], 1).ravel()
-        if hard_stages > 0:
-            u[self.row_slack.start:self.row_slack.start + min(hard_stages, T)] = 0.0
-        return Px, g * cs, Ax, l, u, J
+        F: the RK4 steps at (Xbar[:-1], Ubar) (linearize_fast). trust: (a, delta) half-widths of
+        the trust region around Ubar (None: none); rate_relax: (stages, factor), wider rate
+        limits for the first stages. Filled in one compiled pass (`kernels.qp_step_values`)."""
+        cfg = self.cfg
+        f64 = np.float64
+        Px, g, Ax = np.empty(self._P_nnz), np.empty(self.n), np.empty(len(self.A_perm))
+        l, u = np.empty(self.m), np.empty(self.m)
+        ta, td = (-1.0, -1.0) if trust is None else (float(trust[0]), float(trust[1]))
+        rs, rf = (0, 1.0) if rate_relax is None else (int(rate_relax[0]), float(rate_relax[1]))
+        J = kernels.qp_step_values(
+            np.asarray(x0, dtype=f64), np.asarray(u_prev, dtype=f64), A, B, F, Xbar, Ubar,
+            sd.r, sd.n, sd.yaw_ref, sd.v_ref, sd.v_cap, sd.pt_n, sd.pt_nr, sd.pt_lo, sd.pt_hi, sd.pt_lo_hard,
+            sd.pt_hi_hard, sd.fr_t, sd.fr_off, float(sd.s_stop), int(hard_stages), ta, td, rs, rf,
+            self._w, self._Px0, self._pi_xx, self._pi_xy, self._pi_yy, self._Ax0, self._ai_dynA, self._ai_dynB,
+            self._ai_corr, self._l0, self._u0, self._umin, self._umax, self._lr, self._ur, self._Pb, self._Fb,
+            self._stop_off, self._wdu, cfg.w_lat, cfg.w_yaw, cfg.w_v, cfg.w_a, cfg.w_delta, cfg.rho_corridor,
+            cfg.rho_speed, cfg.v_max, cfg.cost_scale, self.row_dyn.start, self.row_inp.start, self.row_rate.start,
+            self.row_cap.start, self.row_corr.start, self.row_slack.start, self.off_u, self.off_sc, self.off_sv,
+            self.n, Px, g, Ax, l, u)
+        return Px, g, Ax, l, u, J
 
     def dual_shift_index(self, n_shift: int) -> np.ndarray:
         """Index idx (m,) so that y_new = y_old[idx] moves the constraint duals `n_shift` stages
