@@ -49,6 +49,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import shapely
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -56,7 +57,7 @@ sys.path.insert(0, str(ROOT))
 from corridor_planner import CorridorPlanner, MPC, MPCConfig, PlannerConfig  # noqa: E402
 from corridor_planner.backproject import backproject_contour  # noqa: E402
 from corridor_planner.corridor import build_corridor  # noqa: E402
-from corridor_planner.mpc import admissible_speed  # noqa: E402
+from corridor_planner.mpc import admissible_speed, footprint_violation  # noqa: E402
 from perception.camera import CameraRig  # noqa: E402
 
 VIOLATION_TOL_M = 0.01
@@ -85,6 +86,24 @@ def load_episodes(path: Path):
     return eps
 
 
+def speed_probe() -> float:
+    """Milliseconds for a fixed piece of work like the planner's (a Python loop and numpy calls on
+    small arrays), the best of three: the state of the machine. On this project's 2-core VM it
+    has varied by up to 1.7x within a session, and every time here scales with it; compare
+    timings only between runs with similar probes."""
+    best = float("inf")
+    a = np.linspace(0.0, 1.0, 64)
+    for _ in range(3):
+        t = time.perf_counter()
+        s = 0.0
+        for i in range(200_000):
+            s += i * 0.5
+        for _ in range(2_000):
+            s += float(np.sin(a).sum())
+        best = min(best, (time.perf_counter() - t) * 1e3)
+    return best
+
+
 def pct(x, q):
     return float(np.percentile(np.asarray(x, dtype=float), q)) if len(x) else float("nan")
 
@@ -93,14 +112,13 @@ def expert_depth(ep, t: int, cor, horizon_s: float) -> float:
     """How far (m) the expert's own logged future footprint (the one the label was made of) leaves
     the corridor polygon over horizon_s: > 0 where the corridor is narrower than the path the
     expert drove (the 50-point contour's chords, rasterisation, the blind zone near the car)."""
-    from corridor_planner.mpc import footprint_violation
     from perception.geometry import world_to_ego
 
     pose, fut = ep["pose"][t], ep["future"][t]
     n = max(1, min(len(fut), int(round(horizon_s / ep["dt"]))))
     xy = world_to_ego(fut[:n, :2], pose)
     F = np.concatenate([np.zeros((1, 3)), np.concatenate([xy, (fut[:n, 2] - pose[2])[:, None]], 1)], 0)
-    return float(footprint_violation(F, cor.polygon).max())
+    return float(footprint_violation(F, cor.polygon, shapely_only=True).max())
 
 
 def reference_depth(cor, v: float, target: float, u_prev: np.ndarray, cfg: MPCConfig) -> float:
@@ -119,7 +137,7 @@ def logged_control(ep, t: int) -> np.ndarray:
 
 def run_mpc(eps, backend: str, mode: str, max_solves: int, cfg: MPCConfig):
     """Receding-horizon solves over the episodes; returns timing and footprint statistics."""
-    times, cpu, iters, statuses, osqp_ms = [], [], [], {}, []
+    times, cpu, iters, statuses, osqp_ms, admm = [], [], [], {}, [], []
     lateral, any_depth, overrun_flags = [], [], []
     n_unusable = n_capped = n_braked = 0
     n = 0
@@ -167,9 +185,12 @@ def run_mpc(eps, backend: str, mode: str, max_solves: int, cfg: MPCConfig):
                 if res.info.get("osqp_ms") is not None:
                     osqp_ms.append(res.info["osqp_ms"])
                 iters.append(res.iterations)
+                if res.info.get("admm_iterations") is not None:
+                    admm.append(res.info["admm_iterations"])
                 n += 1
             prev, t_prev = res, t
-            depth = res.footprint_depth if res.footprint_depth is not None else np.zeros(len(res.states))
+            # the footprint checked again, independently of the planner's own (compiled) check: shapely
+            depth = footprint_violation(res.states, cor.polygon, shapely_only=True)
             # split: stages whose front is within the corridor's usable extent vs beyond its end
             s_c, _ = cor.project(res.states[:, :2])
             inside = s_c + cfg.length_m / 2 <= cor.usable_length + 1e-6
@@ -202,6 +223,10 @@ def run_mpc(eps, backend: str, mode: str, max_solves: int, cfg: MPCConfig):
         "cpu_median_ms": pct(cpu, 50), "cpu_p95_ms": pct(cpu, 95), "cpu_p99_ms": pct(cpu, 99),
         "cpu_max_ms": float(np.max(cpu)) if cpu else float("nan"),
         "iterations_median": pct(iters, 50), "iterations_p95": pct(iters, 95), "iterations_max": int(max(iters or [0])),
+        # ADMM iterations of all of a solve's attempts (failed ones and the rescue included):
+        # machine-independent, unlike the times
+        "admm_iterations_median": pct(admm, 50), "admm_iterations_p99": pct(admm, 99),
+        "admm_iterations_max": int(max(admm or [0])),
         "statuses": statuses,
         "planned_frames": int(len(any_depth)),
         "footprint_violations": int(viol.sum()),
@@ -243,8 +268,6 @@ def run_plans(eps, n_plans: int, K: int, seed: int = 0, model: bool = False):
     rng = np.random.default_rng(seed)
     totals, stages, depth, raw_depth, statuses, ovr = [], {}, [], [], {}, []
     n = 0
-    from corridor_planner.mpc import footprint_violation
-
     for ep in eps:
         pl = CorridorPlanner(ep["rig"], PlannerConfig())
         ctx = "intersection" if ep["scenario_class"] == "intersection" else "multi_lane"
@@ -279,11 +302,14 @@ def run_plans(eps, n_plans: int, K: int, seed: int = 0, model: bool = False):
                     stages.setdefault(k, []).append(v)
                 n += 1
             first = False
-            depth.append(p.footprint_depth_m)
+            # the returned trajectory against the returned polygon, checked independently (shapely)
+            depth.append(float(np.max(footprint_violation(p.states, shapely.Polygon(p.corridor_ground),
+                                                          shapely_only=True)))
+                         if len(p.corridor_ground) >= 3 else p.footprint_depth_m)
             ovr.append(p.status == "overrun")
             if p.selected >= 0:
                 cor = p.candidates[p.selected].corridor
-                raw_depth.append(float(np.max(footprint_violation(p.states, cor.raw_polygon))))
+                raw_depth.append(float(np.max(footprint_violation(p.states, cor.raw_polygon, shapely_only=True))))
         if n >= n_plans:
             break
     d = np.asarray(depth, dtype=float)
@@ -321,6 +347,7 @@ def main(argv=None):
     eps = load_episodes(data)
     cfg = MPCConfig()
     load0 = os.getloadavg()
+    probe0 = speed_probe()
     t0 = time.perf_counter()
     osqp_closed = run_mpc(eps, "osqp", "closed", args.solves, cfg)
     osqp_rec = run_mpc(eps, "osqp", "recorded", args.solves, cfg)
@@ -334,9 +361,9 @@ def main(argv=None):
             model_plans = run_plans(eps, args.model_plans, args.candidates, model=True)
         else:
             model_plans = {"skipped": f"no checkpoint at {DEFAULT_CHECKPOINT}"}
+    probe1 = speed_probe()
     import casadi
     import osqp
-    import shapely
 
     out = {
         "osqp_median_ms": osqp_closed["median_ms"], "osqp_p95_ms": osqp_closed["p95_ms"],
@@ -348,6 +375,8 @@ def main(argv=None):
         # footprint verification, braking fallback)
         "osqp_solver_median_ms": osqp_closed["solver_median_ms"], "osqp_solver_p99_ms": osqp_closed["solver_p99_ms"],
         "osqp_solves": osqp_closed["solves"], "osqp_iterations_median": osqp_closed["iterations_median"],
+        "osqp_admm_iterations_p99": osqp_closed["admm_iterations_p99"],
+        "osqp_admm_iterations_max": osqp_closed["admm_iterations_max"],
         "casadi_median_ms": cas.get("median_ms"), "casadi_p95_ms": cas.get("p95_ms"),
         "casadi_p99_ms": cas.get("p99_ms"), "casadi_solves": cas.get("solves"),
         "footprint_violations": osqp_closed["footprint_violations"],
@@ -372,6 +401,7 @@ def main(argv=None):
                    "episodes": [e["name"] for e in eps], "solves": args.solves,
                    "casadi_solves": args.casadi_solves, "plans": args.plans},
         "machine": {"cpus": os.cpu_count(), "loadavg_start": load0, "loadavg_end": os.getloadavg(),
+                    "speed_probe_ms_start": probe0, "speed_probe_ms_end": probe1,
                     "python": platform.python_version(), "osqp": osqp.__version__,
                     "casadi": casadi.__version__, "shapely": shapely.__version__},
         "wall_s": time.perf_counter() - t0,

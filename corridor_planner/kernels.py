@@ -468,3 +468,61 @@ def qp_step_values(x0, u_prev, A, B, F, Xbar, Ubar,
     for k in range(min(hard_stages, T)):
         u[row_slack + k] = 0.0
     return J1 + J2
+
+
+@numba.njit("float64[:](float64[:, :], Array(float64, 2, 'A', readonly=True), Array(int64, 1, 'A', readonly=True), "
+            "float64, float64, boolean)", cache=True)
+def footprint_depths(X, V, starts, length, width, with_vertices):
+    """How far (m) each state's length x width rectangle (X (K, >=3): x, y, yaw; polygon frame)
+    leaves a polygon given by its closed rings (V (M, 2): every ring's coordinates, ring r being
+    V[starts[r]:starts[r + 1]] with its first point repeated last; exterior first, then holes)
+    -> (K,): the largest distance of a corner outside the polygon (in/out by the even-odd rule
+    over all rings; a corner within 1e-12 m of the boundary counts as inside) and, with
+    with_vertices, the deepest penetration of a ring vertex into the rectangle
+    (`vertex_penetration`), whichever is larger. The arithmetic of
+    `corridor_planner.mpc.footprint_violation`, which checks it against shapely."""
+    K = X.shape[0]
+    R = starts.shape[0] - 1
+    out = np.zeros(K)
+    hl, hw = 0.5 * length, 0.5 * width
+    for k in range(K):
+        c, s = math.cos(X[k, 2]), math.sin(X[k, 2])
+        best = 0.0
+        for q in range(4):
+            lx = -hl if (q == 0 or q == 3) else hl
+            ly = -hw if q < 2 else hw
+            px = (c * lx - s * ly) + X[k, 0]
+            py = (s * lx + c * ly) + X[k, 1]
+            inside = False
+            for r in range(R):
+                for m in range(starts[r], starts[r + 1] - 1):
+                    ay, by = V[m, 1], V[m + 1, 1]
+                    if (ay > py) != (by > py):
+                        ax, bx = V[m, 0], V[m + 1, 0]
+                        if px < ax + (py - ay) * (bx - ax) / (by - ay):
+                            inside = not inside
+            if inside:
+                continue
+            d2 = np.inf  # outside (or on the boundary): the distance to the nearest edge
+            for r in range(R):
+                for m in range(starts[r], starts[r + 1] - 1):
+                    ax, ay = V[m, 0], V[m, 1]
+                    ex, ey = V[m + 1, 0] - ax, V[m + 1, 1] - ay
+                    L2 = ex * ex + ey * ey
+                    t = 0.0 if L2 <= 0.0 else ((px - ax) * ex + (py - ay) * ey) / L2
+                    t = min(max(t, 0.0), 1.0)
+                    dx, dy = px - (ax + t * ex), py - (ay + t * ey)
+                    dd = dx * dx + dy * dy
+                    if dd < d2:
+                        d2 = dd
+            d = math.sqrt(d2)
+            if d > 1e-12 and d > best:
+                best = d
+        if with_vertices:
+            for m in range(V.shape[0]):
+                dx, dy = V[m, 0] - X[k, 0], V[m, 1] - X[k, 1]
+                pen = min(hl - abs(c * dx + s * dy), hw - abs(-s * dx + c * dy))
+                if pen > best:
+                    best = pen
+        out[k] = best
+    return out

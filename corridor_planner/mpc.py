@@ -123,6 +123,19 @@ class MPCConfig:
     # hard is a poor point to linearise around once its trust region is gone (one SQP iteration
     # from it left a footprint 0.26 m outside where the centre-line start stays inside)
     rescue_guess: str = "centre_line"
+    # a warm start already outside the hard (first-stage) bounds by more than hard_precheck_m: its
+    # trust-region QP is skipped and the solve goes straight to the rescue (no trust region,
+    # linearised on cfg.rescue_guess). Around such a guess the trust region holds the plan near
+    # a path that is outside already; on two recorded sets those QPs made most of the solve-time
+    # tail: 5 of 34 failed after the whole budget (then rescued: ~500 ADMM iterations, the
+    # slowest solves) and 10 more took 200-250 iterations. Skipped, the slowest solve takes 250
+    # and the footprint violations stay 0 (info["guess_outside"])
+    rescue_when_guess_outside: bool = True
+    # a warm solve's hard trust-region QP that stops unconverged at its budget (not detected
+    # infeasible) is retried soft under the same trust region (True), or the solve goes on to the
+    # rescue (False). On three recorded sets (1,200 solves) this happened once: the soft retry also
+    # spent its whole budget, so the solve took 635 ADMM iterations with it and 385 without
+    soft_after_max_iter: bool = False
     # a warm start whose rollout leaves the new corridor by more than this (m): the corridor changed
     # under it (a label cut, an obstacle appearing: the shifted plan drives on past the new far
     # end), so the solve is linearised around the cold start's centre-line guess instead when that
@@ -144,6 +157,8 @@ class MPCConfig:
     polish: bool = False
     osqp_rho: float = 0.1
     osqp_adaptive_rho_tolerance: float = 5.0  # OSQP's default
+    osqp_adaptive_rho_interval: int = 50  # ADMM iterations between rho adaptations (OSQP >= 1.0's default)
+    osqp_check_termination: int = 5  # ADMM iterations between termination checks
     # OSQP >= 1.0 also stops only once the duality gap is small (check_dualgap). Warm-started
     # (real-time, budgeted) solves stop on the primal and dual residuals alone, as OSQP < 1.0 did:
     # about half the ADMM iterations at the median on recorded QPs (80 -> 35), and every solution's
@@ -306,7 +321,7 @@ def footprint_corners(states: np.ndarray, length: float = EGO_LENGTH, width: flo
 
 
 def footprint_violation(states: np.ndarray, polygon, length: float = EGO_LENGTH,
-                        width: float = EGO_WIDTH) -> np.ndarray:
+                        width: float = EGO_WIDTH, *, shapely_only: bool = False) -> np.ndarray:
     """Depth (m) by which each state's true footprint rectangle leaves `polygon` (0 when covered).
 
     states: (K, >=3) x, y, yaw in the polygon's frame (m, rad); polygon: shapely geometry or (M, 2).
@@ -314,8 +329,10 @@ def footprint_violation(states: np.ndarray, polygon, length: float = EGO_LENGTH,
     corner outside) and (b) the largest penetration of a polygon vertex (any ring) into the
     rectangle, i.e. its distance to the rectangle's boundary (the polygon's boundary cutting into
     the footprint between the corners: a notch, a thin obstacle). Both are 0 exactly when the
-    rectangle is covered. Vectorised: one point-in-polygon query for the corners, distances only
-    for those outside, the vertex test in the rectangles' own frames.
+    rectangle is covered. For a Polygon both run in one compiled pass (`kernels.footprint_depths`:
+    even-odd point-in-polygon over the rings, point-segment distances), which the tests hold to
+    shapely's answer; other geometries, and shapely_only=True (an independent check, e.g. the
+    benchmark's), take shapely's point-in-polygon query and distances for the corners outside.
     """
     poly = polygon if isinstance(polygon, shapely.Geometry) else shapely.Polygon(np.asarray(polygon))
     X = np.asarray(states, dtype=np.float64).reshape(-1, np.shape(states)[-1])
@@ -324,15 +341,46 @@ def footprint_violation(states: np.ndarray, polygon, length: float = EGO_LENGTH,
         return np.zeros(0)
     if poly.is_empty:
         return np.full(K, np.inf)
-    depth = _corner_depths(X, poly, length, width)
+    rings = None if shapely_only else _rings(poly)
+    if rings is not None:  # a polygon: corners and vertices in one compiled pass
+        return kernels.footprint_depths(np.ascontiguousarray(X[:, :3]), rings[0], rings[1], float(length),
+                                        float(width), True)
+    depth = _corner_depths(X, poly, length, width, shapely_only=True)
     V = shapely.get_coordinates(poly)  # every ring's vertices
     pen = kernels.vertex_penetration(np.ascontiguousarray(X[:, :3]), np.ascontiguousarray(V), float(length), float(width))
     return np.maximum(depth, pen)
 
 
-def _corner_depths(X: np.ndarray, poly, length: float, width: float) -> np.ndarray:
+def _rings(poly) -> tuple[np.ndarray, np.ndarray] | None:
+    """A shapely Polygon's closed rings for `kernels.footprint_depths`: (coordinates (M, 2), ring
+    starts (R+1,)); None for any other geometry (those take the shapely path)."""
+    if not isinstance(poly, shapely.Polygon):
+        return None
+    for p, r in _RINGS_CACHE:  # the same corridor is checked several times per solve
+        if p is poly:
+            return r
+    rings = shapely.get_rings(poly)
+    V = np.ascontiguousarray(shapely.get_coordinates(rings))
+    starts = np.zeros(len(rings) + 1, dtype=np.int64)
+    np.cumsum(shapely.get_num_coordinates(rings), out=starts[1:])
+    V.setflags(write=False)
+    starts.setflags(write=False)
+    _RINGS_CACHE.insert(0, (poly, (V, starts)))
+    del _RINGS_CACHE[8:]
+    return V, starts
+
+
+_RINGS_CACHE: list = []  # (polygon, rings) of the last polygons checked, newest first (shapely geometries are immutable)
+
+
+def _corner_depths(X: np.ndarray, poly, length: float, width: float, shapely_only: bool = False) -> np.ndarray:
     """(K,) the largest distance (m) of each state's footprint corner outside poly (0: all four in):
-    one point-in-polygon query for all corners, distances only for those outside."""
+    one point-in-polygon query for all corners, distances only for those outside (shapely; the
+    compiled `kernels.footprint_depths` for a Polygon)."""
+    rings = None if shapely_only else _rings(poly)
+    if rings is not None:
+        return kernels.footprint_depths(np.ascontiguousarray(X[:, :3]), rings[0], rings[1], float(length),
+                                        float(width), False)
     corners = footprint_corners(X, length, width).reshape(-1, 2)
     shapely.prepare(poly)
     out = ~shapely.intersects_xy(poly, corners[:, 0], corners[:, 1])
@@ -753,7 +801,17 @@ class LinearMPCQP:
 
     def dual_shift_index(self, n_shift: int) -> np.ndarray:
         """Index idx (m,) so that y_new = y_old[idx] moves the constraint duals `n_shift` stages
-        earlier (the last stages repeat the old last stage), matching a shifted primal guess."""
+        earlier (the last stages repeat the old last stage), matching a shifted primal guess.
+        Built once per shift (read-only)."""
+        n_shift = max(0, int(n_shift))
+        cache = self.__dict__.setdefault("_shift_cache", {})
+        idx = cache.get(n_shift)
+        if idx is None:
+            idx = cache[n_shift] = self._dual_shift_index(n_shift)
+            idx.setflags(write=False)
+        return idx
+
+    def _dual_shift_index(self, n_shift: int) -> np.ndarray:
         idx = np.arange(self.m)
         if n_shift <= 0:
             return idx
@@ -974,8 +1032,9 @@ class OsqpMPC:
     def settings(self) -> dict:
         c = self.cfg
         return dict(eps_abs=c.eps_abs, eps_rel=c.eps_rel, max_iter=c.max_iter, polishing=c.polish, verbose=False,
-                    warm_starting=True, adaptive_rho=True, check_termination=5, rho=c.osqp_rho,
-                    check_dualgap=c.osqp_check_dualgap, adaptive_rho_tolerance=c.osqp_adaptive_rho_tolerance)
+                    warm_starting=True, adaptive_rho=True, check_termination=c.osqp_check_termination, rho=c.osqp_rho,
+                    check_dualgap=c.osqp_check_dualgap, adaptive_rho_tolerance=c.osqp_adaptive_rho_tolerance,
+                    adaptive_rho_interval=c.osqp_adaptive_rho_interval)
 
     def build(self, x0, u_prev, Xbar, Ubar, sd: StageData, hard_stages: int,
               relax: float = 1.0, trust_region: bool = True) -> tuple[QPData, np.ndarray, np.ndarray]:
@@ -1252,6 +1311,7 @@ class MPC:
         self._prev: tuple[np.ndarray, np.ndarray, np.ndarray | None] | None = None  # X, U, z
         self._fail_status = ""
         self._fail_soft = False  # the failed QP had no hard corridor rows
+        self._admm_iters = 0  # ADMM iterations of the current solve, all attempts
         self._prev_braked = False  # the last result was a braking fallback
         self._shifted: tuple | None = None  # the last shifted_guess (X, U) and whether it shifts a brake
         self._qp_gap = 0.0
@@ -1325,12 +1385,15 @@ class MPC:
         res = self._solve_safe(corridor, speed, target_speed, u_prev, guess, iterations, hard_stages, rewarm)
         # wall time inside OSQP itself (matrix updates, warm start, ADMM) for this solve; None for CasADi
         res.info["osqp_ms"] = None if osqp_ms0 is None else float(self.impl.osqp_ms - osqp_ms0)
+        # ADMM iterations over all of this solve's attempts (failed ones included; OSQP only)
+        res.info["admm_iterations"] = self._admm_iters if self.backend == "osqp" else None
         return res
 
     def _solve_safe(self, corridor, speed, target_speed, u_prev, guess, iterations, hard_stages,
                     rewarm: bool) -> MPCResult:
         t0 = time.perf_counter()
         cfg = self.cfg
+        self._admm_iters = 0
         if guess is None:
             self._pending_shift = 0
         x0 = np.array([0.0, 0.0, 0.0, max(0.0, float(speed))])
@@ -1365,6 +1428,7 @@ class MPC:
                             res.status = "ok_soft"
                         res.info["hard_relaxed"] = True
                     res.info["trust_relaxed"] = not trust
+                    res.info["guess_outside"] = fail == "guess_outside"
                     break
                 if trust:
                     fail = self._fail_status
@@ -1548,6 +1612,12 @@ class MPC:
         hard_k = st.hard
         if st.hard > 0 and sd.hard_violation(st.hard) > cfg.hard_precheck_m:
             hard_k, st.relaxed = 0, True  # the guess is already too far out: hard rows would be infeasible
+            if st.it == 0 and st.trust_region and not st.cold and cfg.rescue_when_guess_outside \
+                    and self.backend == "osqp" and cfg.rescue_without_trust:
+                # ... and a trust region around it holds the plan near that guess: straight to the
+                # rescue (no trust region, linearised on the centre line)
+                self._fail_status, self._fail_soft = "guess_outside", True
+                return "fail"
         z_warm = self.qp_pack(st.Xq, st.Uq, st.sc, st.sv)
         first = st.it == 0
         if self.backend == "osqp":
@@ -1558,6 +1628,7 @@ class MPC:
                                         max_iter=st.qp_iters(), trust_region=st.trust_region, warm=not st.cold)
             st.status = str(res.info.status)
             st.total_iter += int(res.info.iter)
+            self._admm_iters += int(res.info.iter)
             st.budget_spent |= bool(st.budget) and st.total_iter >= st.budget
             # max_iter: the iterate is used (real-time iteration); the rollout's footprint is
             # verified like every other solution
@@ -1568,7 +1639,11 @@ class MPC:
                 usable = bool(np.abs(z).max() < 1e4 and scz.max() < 50.0 and svz.max() < 100.0)
             if not usable or z is None:
                 self.impl.reset_warm_start()
-                self._fail_status, self._fail_soft = st.status, hard_k == 0
+                # a hard QP stopped unconverged at its budget: soft under the same trust region is
+                # not tried (cfg.soft_after_max_iter); detected infeasible, it is
+                self._fail_status = st.status
+                self._fail_soft = hard_k == 0 or (res.info.status_val == 7 and not cfg.soft_after_max_iter
+                                                  and st.trust_region and not st.cold)
                 return "fail" if (res.info.status_val in (3, 4) or first) else "stop"
             st.obj = (float(res.info.obj_val) + self.impl.last_qp.const) / cfg.cost_scale + self.impl.qp.last_const
         else:

@@ -419,3 +419,57 @@ def test_qp_step_values_equal_the_numpy_values_step():
         worst_J = max(worst_J, abs(got[5] - ref[5]) / max(1.0, abs(ref[5])))
     assert worst < 1e-12
     assert worst_J < 1e-12  # the cost's sum runs in another order
+
+
+# ---- the footprint check (kernels.footprint_depths behind mpc.footprint_violation) ----------------
+def test_footprint_depths_equal_shapely_on_polygons_with_holes():
+    """Rectangles all over star-shaped polygons with and without holes: the compiled check gives
+    shapely's corner distances and vertex penetrations (1e-9 m), inside, across and outside."""
+    import shapely
+
+    from corridor_planner.mpc import corner_depth, footprint_violation
+
+    rng = np.random.default_rng(11)
+    n_out = n_in = 0
+    for trial in range(40):
+        ang = np.sort(rng.uniform(0, 2 * np.pi, 14))
+        rad = rng.uniform(6, 14, 14)
+        shell = np.stack([rad * np.cos(ang), rad * np.sin(ang)], 1)
+        holes = []
+        if trial % 2:
+            c = rng.uniform(-2, 2, 2)
+            holes.append(c + rng.uniform(0.5, 1.5) * np.array([[1, 0], [0, 1], [-1, 0], [0, -1.0]]))
+        poly = shapely.Polygon(shell, holes)
+        if not poly.is_valid:
+            continue
+        X = np.stack([rng.uniform(-12, 12, 60), rng.uniform(-12, 12, 60), rng.uniform(-np.pi, np.pi, 60)], 1)
+        got = footprint_violation(X, poly)
+        ref = footprint_violation(X, poly, shapely_only=True)
+        assert np.abs(got - ref).max() < 1e-9
+        assert abs(corner_depth(X, poly) - float(kernels.footprint_depths(X, *_rings_of(poly), 5.0, 2.0, False).max())) < 1e-12
+        n_out += int((ref > 0.01).sum())
+        n_in += int((ref == 0).sum())
+    assert n_out > 500 and n_in > 50
+
+
+def _rings_of(poly):
+    from corridor_planner.mpc import _rings
+
+    return _rings(poly)
+
+
+def test_footprint_depths_equal_shapely_on_recorded_plans():
+    """The planner's own check on the recorded replays' corridors and plans (rescues, braking)."""
+    from corridor_planner.mpc import footprint_violation
+
+    calls, _ = _recorded_stage_data_calls(150)
+    worst, n_pos = 0.0, 0
+    for cor, X, *_ in calls:
+        for dy in (0.0, 0.6, 1.2):  # the guess, and shifted out sideways
+            Xs = X.copy()
+            Xs[:, 1] += dy
+            a = footprint_violation(Xs, cor.polygon)
+            b = footprint_violation(Xs, cor.polygon, shapely_only=True)
+            worst = max(worst, float(np.abs(a - b).max()))
+            n_pos += int((b > 0.01).sum())
+    assert worst < 1e-9 and n_pos > 100

@@ -20,8 +20,11 @@ from corridor_planner import MPCConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = Path(__file__).resolve().parent / "data" / "lane_change_corridors"
+# session 8's changes to the rescue path, off: the settings the session-7 tests were recorded with
+SESSION7 = dict(rescue_when_guess_outside=False, soft_after_max_iter=True)
 RECORDED_WITH = dict(osqp_check_dualgap_warm=True, iter_budget_warm=300, rescue_guess="shifted", rewarm_depth_m=0.0,
-                     rewarm_after_brake=False, rescue_iter_budget=0, retry_prim_res_max=0.0)
+                     rewarm_after_brake=False, rescue_iter_budget=0, retry_prim_res_max=0.0,
+                     rescue_when_guess_outside=False, soft_after_max_iter=True)
 
 
 @pytest.fixture(scope="module")
@@ -72,7 +75,8 @@ def test_the_rescue_linearised_on_the_centre_line_stays_inside():
     import bench_mpc as B
     eps = B.load_episodes(Path(__file__).resolve().parent / "data" / "rescue_corridors")
     session5 = dict(osqp_check_dualgap_warm=True, iter_budget_warm=300, rewarm_after_brake=False, rescue_iter_budget=0,
-                    retry_prim_res_max=0.0)
+                    retry_prim_res_max=0.0, rescue_when_guess_outside=False,
+                    soft_after_max_iter=True)
     bad = B.run_mpc(eps, "osqp", "closed", 400, MPCConfig(**session5, rescue_guess="shifted"))
     assert [(b["frame"], round(b["depth_m"], 2)) for b in bad["violating_frames"]] == [(12, 0.26)]
     good = B.run_mpc(eps, "osqp", "closed", 400, MPCConfig(**session5, rescue_guess="centre_line"))
@@ -88,10 +92,14 @@ def test_a_warm_start_far_outside_is_replaced_by_the_centre_line():
     sys.path.insert(0, str(ROOT / "benchmarks"))
     import bench_mpc as B
     eps = B.load_episodes(Path(__file__).resolve().parent / "data" / "rewarm_corridors")
-    bad = B.run_mpc(eps, "osqp", "closed", 400, MPCConfig(rewarm_depth_m=0.0))
+    bad = B.run_mpc(eps, "osqp", "closed", 400, MPCConfig(rewarm_depth_m=0.0, **SESSION7))
     assert [(b["frame"], round(b["depth_m"], 2), b["reference_depth_m"]) for b in bad["violating_frames"]] == [(31, 0.21, 0.0)]
     good = B.run_mpc(eps, "osqp", "closed", 400, MPCConfig())
     assert good["solves"] == 31 and good["violating_frames"] == []
+    # the warm start is outside the hard first-stage bounds too: MPCConfig.rescue_when_guess_outside
+    # alone (session 8) also keeps that frame inside
+    alone = B.run_mpc(eps, "osqp", "closed", 400, MPCConfig(rewarm_depth_m=0.0))
+    assert alone["solves"] == 31 and alone["violating_frames"] == []
 
 
 def test_no_braking_spiral_after_a_braking_fallback():
@@ -104,8 +112,44 @@ def test_no_braking_spiral_after_a_braking_fallback():
     sys.path.insert(0, str(ROOT / "benchmarks"))
     import bench_mpc as B
     eps = B.load_episodes(Path(__file__).resolve().parent / "data" / "brake_spiral_corridors")
-    spiral = B.run_mpc(eps, "osqp", "closed", 400, MPCConfig(rewarm_after_brake=False))
-    fixed = B.run_mpc(eps, "osqp", "closed", 400, MPCConfig())
+    spiral = B.run_mpc(eps, "osqp", "closed", 400, MPCConfig(rewarm_after_brake=False, **SESSION7))
+    fixed = B.run_mpc(eps, "osqp", "closed", 400, MPCConfig(**SESSION7))
     assert spiral["solves"] == fixed["solves"] == 23
     assert (spiral["braked_along_path"], fixed["braked_along_path"]) == (10, 1)
     assert spiral["footprint_violations"] == fixed["footprint_violations"] == 0
+
+
+def test_a_guess_outside_goes_straight_to_the_rescue():
+    """Frames 0-22 of a held-out collect's episode (seed 600 + 7): at the 21st warm solve the
+    shifted plan is already outside the first stages' hard bounds. Its trust-region QP (soft:
+    the precheck relaxes the hard rows) spent the whole budget of 250 ADMM iterations without
+    converging, and the rescue (no trust region, linearised on the centre line) 250 more: the
+    slowest solve of the set. Straight to the rescue (MPCConfig.rescue_when_guess_outside), the
+    slowest solve takes the budget, 250, and every footprint stays inside in both."""
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    import bench_mpc as B
+    import corridor_planner.mpc as M
+
+    eps = B.load_episodes(Path(__file__).resolve().parent / "data" / "guess_outside_corridors")
+    infos = []
+    real = M.MPC.solve
+
+    def spy(self, *a, **k):
+        r = real(self, *a, **k)
+        if k.get("guess") is not None:
+            infos.append(r.info)
+        return r
+
+    M.MPC.solve = spy
+    try:
+        old = B.run_mpc(eps, "osqp", "closed", 400, MPCConfig(**SESSION7))
+        old_its = [i["admm_iterations"] for i in infos]
+        infos.clear()
+        new = B.run_mpc(eps, "osqp", "closed", 400, MPCConfig())
+        new_its = [i["admm_iterations"] for i in infos]
+    finally:
+        M.MPC.solve = real
+    assert old["solves"] == new["solves"] == 22
+    assert max(old_its) == old_its[20] == 500 and infos[20]["guess_outside"] and infos[20]["trust_relaxed"]
+    assert max(new_its) == 250
+    assert old["violating_frames"] == new["violating_frames"] == []
