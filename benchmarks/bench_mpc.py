@@ -58,6 +58,7 @@ from corridor_planner import CorridorPlanner, MPC, MPCConfig, PlannerConfig  # n
 from corridor_planner.backproject import backproject_contour  # noqa: E402
 from corridor_planner.corridor import build_corridor  # noqa: E402
 from corridor_planner.mpc import admissible_speed, footprint_violation  # noqa: E402
+from closed_loop.versions import library_versions  # noqa: E402
 from perception.camera import CameraRig  # noqa: E402
 
 VIOLATION_TOL_M = 0.01
@@ -403,7 +404,7 @@ def main(argv=None):
         "machine": {"cpus": os.cpu_count(), "loadavg_start": load0, "loadavg_end": os.getloadavg(),
                     "speed_probe_ms_start": probe0, "speed_probe_ms_end": probe1,
                     "python": platform.python_version(), "osqp": osqp.__version__,
-                    "casadi": casadi.__version__, "shapely": shapely.__version__},
+                    "casadi": casadi.__version__, "shapely": shapely.__version__, "versions": library_versions()},
         "wall_s": time.perf_counter() - t0,
     }
     text = json.dumps(out, sort_keys=False, default=float)

@@ -456,13 +456,13 @@ def main(argv: list[str] | None = None) -> int:
     jobs = jobs[shard[0]::shard[1]]
     from tqdm import tqdm
 
-    import highway_env
+    from closed_loop.versions import library_versions
 
     config = {"command_line": cmdline, "planners": planners, "commands": commands, "seeds": seeds,
               "seeds_spec": args.seeds, "fault_settings": settings, "traffic": args.traffic,
               "workers": args.workers, "torch_threads": args.torch_threads, "shard": f"{shard[0]}/{shard[1]}", "checkpoint": ckpt,
               "max_steps": args.max_steps, "contourdiff_options": cd_options, "planner_overrides": list(overrides), "episodes_in_shard": len(jobs), "machine": _machine(),
-              "versions": {"highway_env": getattr(highway_env, "__version__", "unknown"), "numpy": np.__version__},
+              "versions": library_versions(),
               "policy_hz": 10, "simulation_hz": 20}
     t0 = time.perf_counter()
     records: list[dict] = []

@@ -17,7 +17,6 @@ import argparse
 import json
 import math
 import os
-import platform
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -278,8 +277,7 @@ def build_manifest(out_dir: Path, cfg: CollectConfig, n_episodes: int) -> dict:
         per_cmd[s["command"]]["dropped_collisions"] += 1
     frames = sum(s["frames"] for s in kept)
     valid = sum(s["valid_frames"] for s in kept)
-    import cv2
-    import highway_env
+    from closed_loop.versions import library_versions
     return {
         "format_version": FORMAT_VERSION,
         "config": cfg.to_dict(),
@@ -295,8 +293,7 @@ def build_manifest(out_dir: Path, cfg: CollectConfig, n_episodes: int) -> dict:
         "invalid_reasons": {r: n for r, n in sorted(reasons.items()) if r != "ok"},
         "label_stats": {f"mean_{k}": (v / valid if valid else None) for k, v in tot.items()},
         "episode_files": [f"ep_{s['index']:06d}.npz" for s in kept],
-        "versions": {"python": platform.python_version(), "numpy": np.__version__, "opencv": cv2.__version__,
-                     "highway_env": getattr(highway_env, "__version__", "unknown")},
+        "versions": library_versions(),
     }
 
 

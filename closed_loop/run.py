@@ -425,9 +425,9 @@ def main(argv: list[str] | None = None) -> int:
         rec["video"] = args.video
         print(f"video: {args.video}")
     if args.json:
-        import highway_env
+        from closed_loop.versions import library_versions
 
-        rec["versions"] = {"highway_env": getattr(highway_env, "__version__", "unknown"), "numpy": np.__version__}
+        rec["versions"] = library_versions()
         if getattr(planner, "checkpoint", None) is not None:
             rec["config"]["checkpoint"] = str(planner.checkpoint)
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)

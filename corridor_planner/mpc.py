@@ -579,7 +579,7 @@ class LinearMPCQP:
 
     # --- A -----------------------------------------------------------------------------------
     def _build_A(self):
-        cfg, T = self.cfg, self.T
+        T = self.T
         rows, cols = [], []
         row = 0
         blocks = {}
@@ -721,7 +721,7 @@ class LinearMPCQP:
     # --- fast per-iteration assembly (step form) ---------------------------------------------
     def _prepare_fast(self):
         """Constant parts and CSC index maps of the step-form QP data (computed once)."""
-        cfg, T, nP, nF = self.cfg, self.T, self.nP, self.nF
+        cfg, T = self.cfg, self.T
         cs = cfg.cost_scale
         w = self.stage_weights()
         self._w = w

@@ -25,7 +25,7 @@ def test_manifest_and_files(small_dataset):
     assert not list(out.rglob("*.tmp"))  # atomic writes leave no temporary file
     assert m["frames"] == sum(v["frames"] for v in m["per_command"].values())
     assert json.loads((out / "manifest.json").read_text())["frames"] == m["frames"]
-    assert m["config"]["seed"] == 100 and "highway_env" in m["versions"]
+    assert m["config"]["seed"] == 100 and m["versions"]["highway-env"] == "1.12.1" and m["versions"]["numpy"] != "missing"
 
 
 def test_dataset_items(small_dataset):

@@ -282,7 +282,7 @@ def test_stage_geometry_from_no_estimate_and_no_stop_line():
 
 
 # ---- the step-form QP data (kernels.qp_step_values behind LinearMPCQP.values_step) ---------------
-from corridor_planner.mpc import NX, NU, OsqpMPC, linearize_fast  # noqa: E402
+from corridor_planner.mpc import NU, NX, OsqpMPC  # noqa: E402
 
 
 def _values_step_numpy(self, x0, u_prev, A, B, F, Xbar, Ubar, sd: StageData, hard_stages: int, trust=None,
