@@ -267,6 +267,51 @@ def _cast_line(ax, ay, bx, by, ox, oy, nx, ny, max_t):
     return max(tm, -max_t), min(tp, max_t), (n_pos % 2) == 1
 
 
+@numba.njit("Tuple((float64[:, :], float64, float64))(float64[:], float64[:], float64[:], float64[:], float64, float64, "
+            "float64, float64, float64, float64, float64, float64, float64, float64)", cache=True)
+def _march(ax, ay, bx, by, px, py, h, step_m, step_far_m, far_from_m, max_length_m, W, end_width_m, kappa_max):
+    """`march_centre_line`'s loop, compiled: the march's points (K, 2) from (px, py) (inside),
+    its last heading and the straight extra length to the boundary at the far end. The same
+    elementary operations in the same order as the Python loop it replaced (the tests compare
+    them on recorded corridors, to the bit)."""
+    out = np.empty((int(max_length_m / min(step_m, step_far_m)) + 8, 2))
+    out[0, 0], out[0, 1] = px, py
+    k = 1
+    s = 0.0
+    end_extra = 0.0
+    two_pi = 2 * np.pi
+    while s < max_length_m:
+        step = step_m if s < far_from_m else step_far_m
+        max_dh = kappa_max * step * 1.5
+        dx, dy = math.cos(h), math.sin(h)
+        nx, ny = -dy, dx
+        qx, qy = px + step * dx, py + step * dy
+        tm, tp, inside = _cast_line(ax, ay, bx, by, qx, qy, nx, ny, W)
+        if not inside or tp - tm < end_width_m or tm <= -W + 1e-9 or tp >= W - 1e-9:
+            _, tf, _ = _cast_line(ax, ay, bx, by, px, py, dx, dy, 2 * step)  # far end: straight to the boundary
+            end_extra = min(tf, step)
+            break
+        c = 0.5 * (tm + tp)
+        mx, my = qx + c * nx, qy + c * ny
+        hn = math.atan2(my - py, mx - px)
+        dh = (hn - h + np.pi) % two_pi - np.pi
+        ox, oy = px, py
+        if abs(dh) <= max_dh:
+            h, px, py = hn, mx, my
+        else:
+            h = h + min(max(dh, -max_dh), max_dh)
+            px, py = px + step * math.cos(h), py + step * math.sin(h)
+        ex, ey = ox - px, oy - py
+        s += math.sqrt(ex * ex + ey * ey)
+        if k == out.shape[0]:  # cannot happen with the steps >= their minimum; grow anyway
+            bigger = np.empty((2 * k, 2))
+            bigger[:k] = out
+            out = bigger
+        out[k, 0], out[k, 1] = px, py
+        k += 1
+    return out[:k].copy(), h, end_extra
+
+
 class Caster:
     """Casts single lines o + t n against a polygon's edges (a, b) (prepared once).
 
@@ -330,31 +375,9 @@ def march_centre_line(a: np.ndarray, b: np.ndarray, start=(0.0, 0.0, 0.0), *, st
     cast = Caster(a, b)
     if not cast(p, np.array([-np.sin(h), np.cos(h)]), W)[2]:
         return None, h
-    pts = [p.copy()]
-    s = 0.0
-    end_extra = 0.0
-    while s < max_length_m:
-        step = step_m if s < far_from_m else step_far_m
-        max_dh = kappa_max * step * 1.5
-        dirv = np.array([np.cos(h), np.sin(h)])
-        n = np.array([-dirv[1], dirv[0]])
-        q = p + step * dirv
-        tm, tp, inside = cast(q, n, W)
-        if not inside or tp - tm < end_width_m or tm <= -W + 1e-9 or tp >= W - 1e-9:
-            _, tf, _ = cast(p, dirv, 2 * step)  # far end: straight ahead to the boundary
-            end_extra = float(min(tf, step))
-            break
-        mid = q + 0.5 * (tm + tp) * n
-        hn = float(np.arctan2(mid[1] - p[1], mid[0] - p[0]))
-        dh = (hn - h + np.pi) % (2 * np.pi) - np.pi
-        if abs(dh) <= max_dh:
-            h, p = hn, mid
-        else:
-            h = h + float(np.clip(dh, -max_dh, max_dh))
-            p = p + step * np.array([np.cos(h), np.sin(h)])
-        s += float(np.linalg.norm(pts[-1] - p))
-        pts.append(p.copy())
-    pts_a = np.asarray(pts)
+    pts_a, h, end_extra = _march(cast.ax, cast.ay, cast.bx, cast.by, float(p[0]), float(p[1]), h, float(step_m),
+                                 float(step_far_m), float(far_from_m), float(max_length_m), float(W),
+                                 float(end_width_m), float(kappa_max))
     if len(pts_a) >= 2 and end_extra > 1e-6:
         last_dir = pts_a[-1] - pts_a[-2]
         last_dir /= max(np.linalg.norm(last_dir), 1e-9)

@@ -226,3 +226,104 @@ def test_the_compiled_single_line_cast_equals_the_vectorised_one():
         for i in range(30):
             tm, tp, inside = cast(o[i], n[i], 25.0)
             assert (tm, tp, inside) == (lo[i], hi[i], bool(ins[i]))
+
+
+# the centre-line march as it was in Python (session 7), the reference of the compiled loop
+from perception.manoeuvre import KAPPA_MAX, Caster  # noqa: E402
+
+
+def _march_centre_line_python(a: np.ndarray, b: np.ndarray, start=(0.0, 0.0, 0.0), *, step_m: float = 1.0,
+                      step_far_m: float = 2.0, far_from_m: float = 15.0, max_length_m: float = 120.0,
+                      max_half_width_m: float = 25.0, end_width_m: float = 0.6,
+                      kappa_max: float = KAPPA_MAX) -> tuple[np.ndarray | None, float]:
+    """March a centre line through the polygon with edges (a, b) from `start` (x, y, yaw).
+
+    At each step a cross-section perpendicular to the current heading is cast one step ahead; its
+    midpoint is the next point (heading changes limited by kappa_max). The march ends where the
+    cross-section leaves the polygon or gets narrower than end_width_m; the last point is then
+    continued straight to the boundary. Returns (points (K, 2) start first, end heading) or
+    (None, yaw) when the start is outside the polygon.
+    """
+    p = np.array(start[:2], dtype=np.float64)
+    h = float(start[2])
+    W = max_half_width_m
+    cast = Caster(a, b)
+    if not cast(p, np.array([-np.sin(h), np.cos(h)]), W)[2]:
+        return None, h
+    pts = [p.copy()]
+    s = 0.0
+    end_extra = 0.0
+    while s < max_length_m:
+        step = step_m if s < far_from_m else step_far_m
+        max_dh = kappa_max * step * 1.5
+        dirv = np.array([np.cos(h), np.sin(h)])
+        n = np.array([-dirv[1], dirv[0]])
+        q = p + step * dirv
+        tm, tp, inside = cast(q, n, W)
+        if not inside or tp - tm < end_width_m or tm <= -W + 1e-9 or tp >= W - 1e-9:
+            _, tf, _ = cast(p, dirv, 2 * step)  # far end: straight ahead to the boundary
+            end_extra = float(min(tf, step))
+            break
+        mid = q + 0.5 * (tm + tp) * n
+        hn = float(np.arctan2(mid[1] - p[1], mid[0] - p[0]))
+        dh = (hn - h + np.pi) % (2 * np.pi) - np.pi
+        if abs(dh) <= max_dh:
+            h, p = hn, mid
+        else:
+            h = h + float(np.clip(dh, -max_dh, max_dh))
+            p = p + step * np.array([np.cos(h), np.sin(h)])
+        s += float(np.linalg.norm(pts[-1] - p))
+        pts.append(p.copy())
+    pts_a = np.asarray(pts)
+    if len(pts_a) >= 2 and end_extra > 1e-6:
+        last_dir = pts_a[-1] - pts_a[-2]
+        last_dir /= max(np.linalg.norm(last_dir), 1e-9)
+        pts_a = np.vstack([pts_a, pts_a[-1] + end_extra * last_dir])
+    elif len(pts_a) == 1 and end_extra > 1e-6:
+        pts_a = np.vstack([pts_a, pts_a[-1] + end_extra * np.array([np.cos(h), np.sin(h)])])
+    return pts_a, h
+
+
+def test_the_compiled_march_equals_the_python_loop():
+    """The centre-line march (`march_centre_line`, its loop compiled) against the Python loop it
+    replaced, to the bit: recorded label corridors back-projected (tests/data), marched from the
+    ego and from offset starts, and random star-shaped polygons with holes."""
+    from pathlib import Path
+
+    import shapely
+
+    from corridor_planner.backproject import backproject_contour
+    from perception.manoeuvre import _edges, march_centre_line
+
+    polys = []
+    root = Path(__file__).resolve().parent / "data"
+    import json
+    from perception.camera import CameraRig
+    for f in sorted(root.glob("*_corridors/ep_*.npz")):
+        with np.load(f, allow_pickle=False) as z:
+            rig = CameraRig.from_dict(json.loads(str(z["meta"]))["rig"])
+            for t in range(0, len(z["valid"]), 3):
+                g = backproject_contour(rig, z["contour"][t])
+                if g.ok:
+                    polys.append(g.polygon)
+    rng = np.random.default_rng(8)
+    for _ in range(20):
+        ang = np.sort(rng.uniform(0, 2 * np.pi, 12))
+        rad = rng.uniform(8, 30, 12)
+        hole = [rng.uniform(3, 6, 2) + np.array([[0, 0], [1.5, 0], [1.5, 1.5], [0, 1.5]])]
+        p = shapely.Polygon(np.stack([rad * np.cos(ang), rad * np.sin(ang)], 1), hole)
+        if p.is_valid:
+            polys.append(p)
+    assert len(polys) > 40
+    n = 0
+    for poly in polys:
+        a, b = _edges(poly)
+        for start in ((0.0, 0.0, 0.0), (0.5, -0.3, 0.2), (1.0, 0.4, -0.35)):
+            for kw in ({}, {"step_m": 0.5, "far_from_m": 5.0, "max_length_m": 40.0}):
+                got, h1 = march_centre_line(a, b, start, **kw)
+                ref, h2 = _march_centre_line_python(a, b, start, **kw)
+                assert (got is None) == (ref is None)
+                if got is not None:
+                    assert got.shape == ref.shape and np.array_equal(got, ref) and h1 == h2
+                    n += 1
+    assert n > 150
