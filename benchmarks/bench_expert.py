@@ -28,6 +28,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from tqdm import tqdm  # noqa: E402
 
+from closed_loop.workers import exit_with_parent  # noqa: E402
 from perception.commands import COMMANDS, command_name  # noqa: E402
 
 
@@ -99,7 +100,7 @@ def main(argv: list[str] | None = None) -> dict:
     rows: list[dict] = []
     with tqdm(total=len(jobs), file=sys.stderr, desc="expert episodes") as bar:
         if a.workers > 1:
-            with ProcessPoolExecutor(a.workers) as ex:
+            with ProcessPoolExecutor(a.workers, initializer=exit_with_parent) as ex:
                 for r in ex.map(_episode, jobs, chunksize=1):
                     rows.append(r)
                     bar.update()

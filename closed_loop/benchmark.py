@@ -115,6 +115,9 @@ _PLANNERS: dict = {}
 
 
 def _init_worker(threads: int) -> None:
+    from closed_loop.workers import exit_with_parent
+
+    exit_with_parent()  # a killed benchmark leaves no worker running on
     if threads >= 1:
         from closed_loop.run import set_torch_threads
 

@@ -336,7 +336,9 @@ def run_episodes(run_fn, episodes: int, cfg, out: Path, workers: int, progress: 
             run_fn(i, cfg, str(out))
             bar.update(1)
     else:
-        with ProcessPoolExecutor(max_workers=workers) as ex:
+        from closed_loop.workers import exit_with_parent
+
+        with ProcessPoolExecutor(max_workers=workers, initializer=exit_with_parent) as ex:
             futs = [ex.submit(run_fn, i, cfg, str(out)) for i in todo]
             for f in as_completed(futs):
                 f.result()
