@@ -1,10 +1,12 @@
 """ContourDiff sampling speed and quality: 6 corridors for one image, full DDPM vs the default sampler.
 
-    python benchmarks/bench_sampling.py --data DIR [--checkpoint CKPT] [--frames 100] [--repeats 30]
+    python benchmarks/bench_sampling.py --data DIR [--checkpoint CKPT] [--frames 100] [--repeats 30] [--threads 2]
 
 Prints one JSON object: ms_ddpm / ms_default (median wall-clock ms to produce 6 corridors for one
-image, the image encoder included, one torch thread, after warm-up), their p95, and the IoU of each
-sampler (mean over the 6 samples, unconditioned) on `--frames` valid frames of DIR.
+image, the image encoder included, after warm-up), their p95, and the IoU of each sampler (mean
+over the 6 samples, unconditioned) on `--frames` valid frames of DIR. Torch threads: 2 (the
+machine's two cores, as `plan()` uses them) unless --threads says otherwise; on this VM one thread
+was as fast in its fast states and up to 1.5x slower in its slow ones.
 """
 from __future__ import annotations
 
@@ -26,7 +28,7 @@ def main() -> None:
     ap.add_argument("--checkpoint", default=None)
     ap.add_argument("--frames", type=int, default=100)
     ap.add_argument("--repeats", type=int, default=30)
-    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--threads", type=int, default=2)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     pol = ContourDiffPolicy.from_checkpoint(args.checkpoint)
