@@ -169,6 +169,19 @@ def project_local(p: np.ndarray, s0: np.ndarray, C: np.ndarray, S: np.ndarray, D
     return s_out, e_out
 
 
+@numba.njit(cache=True)
+def _deepest_vertex(V, x, y, c, s, hl, hw, best):
+    """max(best, the deepest penetration (m) of a point of V (M, 2) into the 2 hl x 2 hw rectangle
+    centred at (x, y) with heading (cos, sin) = (c, s)): the vertex test of `vertex_penetration`
+    and `footprint_depths`."""
+    for m in range(V.shape[0]):
+        dx, dy = V[m, 0] - x, V[m, 1] - y
+        pen = min(hl - abs(c * dx + s * dy), hw - abs(-s * dx + c * dy))
+        if pen > best:
+            best = pen
+    return best
+
+
 @numba.njit("float64[:](float64[:, :], float64[:, :], float64, float64)", cache=True)
 def vertex_penetration(X: np.ndarray, V: np.ndarray, length: float, width: float) -> np.ndarray:
     """For each state (x, y, yaw) of X (K, >=3): how deep (m) the deepest point of V (M, 2) lies
@@ -179,14 +192,7 @@ def vertex_penetration(X: np.ndarray, V: np.ndarray, length: float, width: float
     out = np.zeros(K)
     hl, hw = 0.5 * length, 0.5 * width
     for k in range(K):
-        c, s = math.cos(X[k, 2]), math.sin(X[k, 2])
-        best = 0.0
-        for m in range(V.shape[0]):
-            dx, dy = V[m, 0] - X[k, 0], V[m, 1] - X[k, 1]
-            pen = min(hl - abs(c * dx + s * dy), hw - abs(-s * dx + c * dy))
-            if pen > best:
-                best = pen
-        out[k] = best
+        out[k] = _deepest_vertex(V, X[k, 0], X[k, 1], math.cos(X[k, 2]), math.sin(X[k, 2]), hl, hw, 0.0)
     return out
 
 
@@ -519,10 +525,6 @@ def footprint_depths(X, V, starts, length, width, with_vertices):
             if d > 1e-12 and d > best:
                 best = d
         if with_vertices:
-            for m in range(V.shape[0]):
-                dx, dy = V[m, 0] - X[k, 0], V[m, 1] - X[k, 1]
-                pen = min(hl - abs(c * dx + s * dy), hw - abs(-s * dx + c * dy))
-                if pen > best:
-                    best = pen
+            best = _deepest_vertex(V, X[k, 0], X[k, 1], c, s, hl, hw, best)
         out[k] = best
     return out
