@@ -137,6 +137,15 @@ def _densify(ring: np.ndarray, step: float) -> np.ndarray:
     return ring[idx] + frac[:, None] * (nxt[idx] - ring[idx])
 
 
+def _distinct_rows_below_3(r: np.ndarray) -> bool:
+    """Whether the (K, 2) array has fewer than 3 distinct rows (len(np.unique(r, axis=0)) < 3
+    without the sort)."""
+    d0 = (r != r[0]).any(1)
+    if not d0.any():
+        return True
+    return not (d0 & (r != r[int(np.argmax(d0))]).any(1)).any()
+
+
 def ego_footprint(length: float = EGO_LENGTH, width: float = EGO_WIDTH) -> Polygon:
     """The ego's own rectangle at the origin of the ego frame."""
     return box(-length / 2, -width / 2, length / 2, width / 2)
@@ -167,7 +176,7 @@ def backproject_contour(rig: CameraRig, contour: np.ndarray,
         return GroundPolygon(False, "nan")
     H, W = rig.height, rig.width
     px = to_pixels(c, H, W)
-    if len(np.unique(np.round(px, 3), axis=0)) < 3:
+    if _distinct_rows_below_3(np.round(px, 3)):
         return GroundPolygon(False, "degenerate")
     bottom = np.array([(W - 1) / 2.0, H - 1.0])
     raw = Polygon(px)

@@ -32,6 +32,8 @@ from perception.manoeuvre import (KAPPA_MAX, Caster as _Caster, cast_cross_secti
                                   resample_polyline, smooth_centre_line)
 from perception.manoeuvre import smooth_polyline as _smooth
 
+_NO_GUESS = np.zeros(0)  # project_global without a guess
+
 
 
 @dataclass(frozen=True)
@@ -162,50 +164,13 @@ class Corridor:
         projection on the right branch of a curved path). Beyond the ends, s is extrapolated
         along the end tangents (s < 0 or s > s[-1]).
         """
-        p = np.asarray(points, dtype=np.float64).reshape(-1, 2)
-        C = self.centre
-        nS = len(C)
-        # nearest centre sample, coarse to fine (every `step`-th sample, then its neighbourhood),
-        # optionally within the window around s_guess; then the two segments beside it
-        step = 4 if nS > 32 else 1
-        coarse = np.arange(0, nS, step)
-        Cc = C[coarse]
-        d2 = (p[:, 0, None] - Cc[None, :, 0]) ** 2 + (p[:, 1, None] - Cc[None, :, 1]) ** 2
-        if s_guess is not None:
-            sg = np.asarray(s_guess, dtype=np.float64).reshape(-1)
-            far = np.abs(self.s[coarse][None, :] - sg[:, None]) > window_m
-            d2w = np.where(far, np.inf, d2)
-            ok = np.isfinite(d2w).any(1)
-            d2 = np.where(ok[:, None], d2w, d2)
-        ic = coarse[np.argmin(d2, axis=1)]
-        if step > 1:
-            cand = np.clip(ic[:, None] + np.arange(-step, step + 1)[None], 0, nS - 1)  # (N, 2 step + 1)
-            Cf = C[cand]
-            d2f = ((p[:, None, :] - Cf) ** 2).sum(-1)
-            i = cand[np.arange(len(p)), np.argmin(d2f, axis=1)]
-        else:
-            i = ic
-        best_s = np.empty(len(p))
-        best_e = np.empty(len(p))
-        best_d = np.full(len(p), np.inf)
-        for j in (np.maximum(i - 1, 0), np.minimum(i, nS - 2)):
-            a = C[j]
-            d = C[j + 1] - a
-            L2 = np.maximum((d * d).sum(1), 1e-12)
-            r = p - a
-            t = (r * d).sum(1) / L2
-            lo_t = np.where(j == 0, -np.inf, 0.0)
-            hi_t = np.where(j == nS - 2, np.inf, 1.0)
-            t = np.clip(t, lo_t, hi_t)
-            q = a + t[:, None] * d
-            dd = ((p - q) ** 2).sum(1)
-            seglen = np.sqrt(L2)
-            e = (d[:, 0] * r[:, 1] - d[:, 1] * r[:, 0]) / seglen
-            better = dd < best_d
-            best_d = np.where(better, dd, best_d)
-            best_s = np.where(better, self.s[j] + t * seglen, best_s)
-            best_e = np.where(better, e, best_e)
-        return best_s, best_e
+        p = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 2)
+        if s_guess is None:
+            return kernels.project_global(p, self.centre, self.s, _NO_GUESS, False, float(window_m))
+        sg = np.ascontiguousarray(s_guess, dtype=np.float64).reshape(-1)
+        if len(sg) != len(p):
+            raise ValueError(f"s_guess has {len(sg)} values for {len(p)} points")
+        return kernels.project_global(p, self.centre, self.s, sg, True, float(window_m))
 
     def fields(self) -> tuple[np.ndarray, np.ndarray]:
         """(S, 6) samples of (centre x, centre y, heading, curvature, lo, hi) and (S-1, 6) their

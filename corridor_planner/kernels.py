@@ -169,6 +169,74 @@ def project_local(p: np.ndarray, s0: np.ndarray, C: np.ndarray, S: np.ndarray, D
     return s_out, e_out
 
 
+@numba.njit("Tuple((float64[:], float64[:]))(float64[:, :], Array(float64, 2, 'A', readonly=True), "
+             "Array(float64, 1, 'A', readonly=True), float64[:], boolean, float64)", cache=True)
+def project_global(p: np.ndarray, C: np.ndarray, S: np.ndarray, s_guess: np.ndarray, use_guess: bool,
+                   window_m: float):
+    """Nearest points of p (N, 2) on the polyline C (nS nodes, arc lengths S) -> (s (N,), signed
+    lateral offset e (N,), left +): the whole-line search of `Corridor.project` (every 4th node,
+    then the 4 nodes either side of the nearest, then the two segments beside the nearest node;
+    the end segments extend along the end tangents). use_guess: only nodes within window_m of
+    s_guess (N,) are searched in the coarse pass, unless none is."""
+    N = p.shape[0]
+    nS = C.shape[0]
+    step = 4 if nS > 32 else 1
+    s_out = np.empty(N)
+    e_out = np.empty(N)
+    for q in range(N):
+        px, py = p[q, 0], p[q, 1]
+        # coarse pass (np.argmin's rule: the first minimum, or the first NaN)
+        ic = -1
+        best = np.inf
+        if use_guess:
+            for c in range(0, nS, step):
+                if abs(S[c] - s_guess[q]) > window_m:
+                    continue
+                dd = (px - C[c, 0]) ** 2 + (py - C[c, 1]) ** 2
+                if dd < best:
+                    best, ic = dd, c
+        if ic < 0:
+            for c in range(0, nS, step):
+                dd = (px - C[c, 0]) ** 2 + (py - C[c, 1]) ** 2
+                if math.isnan(dd):
+                    ic = c
+                    break
+                if ic < 0 or dd < best:
+                    best, ic = dd, c
+        i = ic
+        if step > 1:  # fine pass over the nodes around the coarse one
+            i = -1
+            for o in range(-step, step + 1):
+                c = min(max(ic + o, 0), nS - 1)
+                dd = (px - C[c, 0]) ** 2 + (py - C[c, 1]) ** 2
+                if math.isnan(dd):
+                    i = c
+                    break
+                if i < 0 or dd < best:
+                    best, i = dd, c
+        bd, bs, be = np.inf, np.nan, np.nan
+        for jj in range(2):
+            j = max(i - 1, 0) if jj == 0 else min(i, nS - 2)
+            ax, ay = C[j, 0], C[j, 1]
+            dx, dy = C[j + 1, 0] - ax, C[j + 1, 1] - ay
+            L2 = max(dx * dx + dy * dy, 1e-12)
+            rx, ry = px - ax, py - ay
+            t = (rx * dx + ry * dy) / L2
+            lo = -np.inf if j == 0 else 0.0
+            hi = np.inf if j == nS - 2 else 1.0
+            t = min(max(t, lo), hi)
+            qx, qy = ax + t * dx, ay + t * dy
+            dd = (px - qx) ** 2 + (py - qy) ** 2
+            seglen = math.sqrt(L2)
+            if dd < bd:
+                bd = dd
+                bs = S[j] + t * seglen
+                be = (dx * ry - dy * rx) / seglen
+        s_out[q] = bs
+        e_out[q] = be
+    return s_out, e_out
+
+
 @numba.njit(cache=True)
 def _deepest_vertex(V, x, y, c, s, hl, hw, best):
     """max(best, the deepest penetration (m) of a point of V (M, 2) into the 2 hl x 2 hw rectangle

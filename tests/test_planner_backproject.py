@@ -112,3 +112,20 @@ def test_range_aware_width_repair_on_a_tapering_corridor():
     assert got[0.0] == pytest.approx(10.0, abs=1.0)
     assert got[0.005] == pytest.approx(20.0, abs=1.0)
     assert got[0.01] >= 37.0
+
+
+def test_distinct_row_check_equals_np_unique():
+    from corridor_planner.backproject import _distinct_rows_below_3
+
+    rng = np.random.default_rng(3)
+    seen = set()
+    for _ in range(3000):
+        k = int(rng.integers(1, 8))
+        vals = rng.integers(0, int(rng.integers(1, 4)), (k, 2)).astype(float)  # many repeated rows
+        got = _distinct_rows_below_3(vals)
+        assert got == (len(np.unique(vals, axis=0)) < 3)
+        seen.add(got)
+    assert seen == {True, False}
+    # two distinct rows repeated, and a collinear line of three: the rule counts rows, not area
+    assert _distinct_rows_below_3(np.array([[0.0, 0.0], [1.0, 1.0]] * 25))
+    assert not _distinct_rows_below_3(np.array([[0.0, 0.0], [1.0, 1.0], [2.0, 2.0]]))

@@ -473,3 +473,67 @@ def test_footprint_depths_equal_shapely_on_recorded_plans():
             worst = max(worst, float(np.abs(a - b).max()))
             n_pos += int((b > 0.01).sum())
     assert worst < 1e-9 and n_pos > 100
+
+
+# ---- the whole-line projection (kernels.project_global behind Corridor.project) -----------------
+def _project_numpy(cor: Corridor, points: np.ndarray, s_guess: np.ndarray | None = None, window_m: float = 8.0):
+    """The numpy Corridor.project the kernel replaced, kept as the reference."""
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    C = cor.centre
+    nS = len(C)
+    step = 4 if nS > 32 else 1
+    coarse = np.arange(0, nS, step)
+    Cc = C[coarse]
+    d2 = (p[:, 0, None] - Cc[None, :, 0]) ** 2 + (p[:, 1, None] - Cc[None, :, 1]) ** 2
+    if s_guess is not None:
+        sg = np.asarray(s_guess, dtype=np.float64).reshape(-1)
+        far = np.abs(cor.s[coarse][None, :] - sg[:, None]) > window_m
+        d2w = np.where(far, np.inf, d2)
+        ok = np.isfinite(d2w).any(1)
+        d2 = np.where(ok[:, None], d2w, d2)
+    ic = coarse[np.argmin(d2, axis=1)]
+    if step > 1:
+        cand = np.clip(ic[:, None] + np.arange(-step, step + 1)[None], 0, nS - 1)
+        d2f = ((p[:, None, :] - C[cand]) ** 2).sum(-1)
+        i = cand[np.arange(len(p)), np.argmin(d2f, axis=1)]
+    else:
+        i = ic
+    best_s, best_e, best_d = np.empty(len(p)), np.empty(len(p)), np.full(len(p), np.inf)
+    for j in (np.maximum(i - 1, 0), np.minimum(i, nS - 2)):
+        a = C[j]
+        d = C[j + 1] - a
+        L2 = np.maximum((d * d).sum(1), 1e-12)
+        r = p - a
+        t = (r * d).sum(1) / L2
+        t = np.clip(t, np.where(j == 0, -np.inf, 0.0), np.where(j == nS - 2, np.inf, 1.0))
+        q = a + t[:, None] * d
+        dd = ((p - q) ** 2).sum(1)
+        seglen = np.sqrt(L2)
+        e = (d[:, 0] * r[:, 1] - d[:, 1] * r[:, 0]) / seglen
+        better = dd < best_d
+        best_d = np.where(better, dd, best_d)
+        best_s = np.where(better, cor.s[j] + t * seglen, best_s)
+        best_e = np.where(better, e, best_e)
+    return best_s, best_e
+
+
+def test_project_global_equals_the_numpy_projection():
+    calls, _ = _recorded_stage_data_calls(400)
+    cors = list({id(c[0]): c[0] for c in calls}.values())
+    from corridor_planner.corridor import build_corridor
+    from shapely.geometry import box
+    cors.append(build_corridor(box(-3.0, -2.0, 9.0, 2.0)))  # a short line: no coarse pass
+    rng = np.random.default_rng(11)
+    n_short = n_pts = 0
+    for cor in cors:
+        n_short += len(cor.centre) <= 32
+        lo, hi = cor.centre.min(0) - 10.0, cor.centre.max(0) + 10.0
+        pts = rng.uniform(lo, hi, (60, 2))
+        near = cor.centre[rng.integers(0, len(cor.centre), 40)] + rng.normal(0, 1.5, (40, 2))
+        pts = np.vstack([pts, near, cor.centre[:3], cor.centre[-3:]])
+        n_pts += len(pts)
+        for guess in (None, rng.uniform(cor.s[0] - 5, cor.s[-1] + 5, len(pts)), np.full(len(pts), 1e6)):
+            s, e = cor.project(pts, guess, 6.0)
+            s_ref, e_ref = _project_numpy(cor, pts, guess, 6.0)
+            assert np.array_equal(s, s_ref) and np.array_equal(e, e_ref)
+    assert len(cors) > 20 and n_short >= 1 and n_pts > 2000
