@@ -30,6 +30,7 @@ from tqdm import tqdm  # noqa: E402
 
 from closed_loop.workers import exit_with_parent  # noqa: E402
 from perception.commands import COMMANDS, command_name  # noqa: E402
+from perception.data import atomic_write_bytes  # noqa: E402
 
 
 def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
@@ -123,8 +124,7 @@ def main(argv: list[str] | None = None) -> dict:
     text = json.dumps(result, indent=1, default=str)
     print(text)
     if a.out:
-        a.out.parent.mkdir(parents=True, exist_ok=True)
-        a.out.write_text(text)
+        atomic_write_bytes(a.out, lambda f: f.write(text.encode()))
     return result
 
 

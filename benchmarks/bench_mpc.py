@@ -60,6 +60,7 @@ from corridor_planner.corridor import build_corridor  # noqa: E402
 from corridor_planner.mpc import admissible_speed, footprint_violation  # noqa: E402
 from closed_loop.versions import library_versions  # noqa: E402
 from perception.camera import CameraRig  # noqa: E402
+from perception.data import atomic_write_bytes  # noqa: E402
 
 VIOLATION_TOL_M = 0.01
 STEER_STATE = "own"  # closed mode: the steering state is the previous plan's ("own") or the logged one
@@ -409,7 +410,7 @@ def main(argv=None):
     }
     text = json.dumps(out, sort_keys=False, default=float)
     if args.out:
-        Path(args.out).write_text(json.dumps(out, indent=2, default=float) + "\n")
+        atomic_write_bytes(args.out, lambda f: f.write((json.dumps(out, indent=2, default=float) + "\n").encode()))
     print(text)
 
 

@@ -42,6 +42,7 @@ from closed_loop.faults import fault_label, parse_faults
 from closed_loop.metrics import wilson_interval
 from closed_loop.planners import PLANNERS
 from perception.commands import COMMANDS, command_name
+from perception.data import atomic_write_bytes
 
 __all__ = ["parse_seeds", "parse_shard", "episode_list", "aggregate", "aggregate_group", "write_outputs",
            "merge", "main"]
@@ -267,7 +268,7 @@ def plots(by_fault: dict, base: Path) -> list[str]:
     def save(fig, suffix: str) -> None:
         fig.tight_layout()
         path = str(base.with_name(base.stem + suffix))
-        fig.savefig(path, dpi=100)
+        atomic_write_bytes(path, lambda f: fig.savefig(f, dpi=100, format="png"))
         plt.close(fig)
         written.append(path)
 
@@ -341,11 +342,10 @@ def write_outputs(records: list[dict], config: dict, out: str | Path, make_plots
         "harness_errors": [r for r in records if "error" in r][:20],
         "episodes": records,
     }
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.name + ".tmp")
-    tmp.write_text(json.dumps(doc, indent=1, allow_nan=False, default=_default))
-    os.replace(tmp, out)
-    out.with_suffix(".md").write_text(markdown(by_fault, doc["config"]))
+    text = json.dumps(doc, indent=1, allow_nan=False, default=_default)
+    atomic_write_bytes(out, lambda f: f.write(text.encode()))
+    md = markdown(by_fault, doc["config"])
+    atomic_write_bytes(out.with_suffix(".md"), lambda f: f.write(md.encode()))
     if make_plots and by_fault:
         doc["config"]["plots"] = plots(by_fault, out)
     return doc

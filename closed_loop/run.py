@@ -39,6 +39,7 @@ from closed_loop.metrics import footprint_offroad, footprint_time_to_collision
 from closed_loop.planners import PLANNERS, CheckpointMissing, Planner, make_planner
 from closed_loop.scenarios import EpisodeMonitor, get_scenario, make_env, scenario_for_command
 from closed_loop.video import VideoWriter
+from perception.data import atomic_write_bytes
 from perception.commands import COMMANDS, command_name
 from perception.geometry import ego_to_world
 
@@ -326,7 +327,7 @@ def plot_trajectories(record: dict, path: str | Path, network=None) -> None:
     ax.set_aspect("equal")
     ax.legend(loc="best", fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    atomic_write_bytes(path, lambda f: fig.savefig(f, dpi=110, format=Path(path).suffix.lstrip(".") or "png"))
     plt.close(fig)
 
 
@@ -430,8 +431,8 @@ def main(argv: list[str] | None = None) -> int:
         rec["versions"] = library_versions()
         if getattr(planner, "checkpoint", None) is not None:
             rec["config"]["checkpoint"] = str(planner.checkpoint)
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(_jsonable(rec), indent=1))
+        text = json.dumps(_jsonable(rec), indent=1)
+        atomic_write_bytes(args.json, lambda f: f.write(text.encode()))
         print(f"json: {args.json}")
     return 0
 

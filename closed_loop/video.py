@@ -1,9 +1,12 @@
 """The closed loop's video: the front camera with the chosen corridor (green) and the candidate
 corridors (orange) drawn in, beside highway-env's top-down view (`env.render()`, rgb_array), with a
 few lines of text (planner, command, time, speed, status, latency, fallback). Written with OpenCV's
-mp4v codec at the policy rate. Contours are in normalized image coordinates (DESIGN.md)."""
+mp4v codec at the policy rate, into a temporary file beside the target that `close()` renames onto
+it (a killed run leaves no half-written video under the asked name). Contours are in normalized
+image coordinates (DESIGN.md)."""
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
@@ -23,6 +26,8 @@ class VideoWriter:
 
         self.cv2 = cv2
         self.path = str(path)
+        p = Path(self.path)
+        self.tmp_path = str(p.with_name(f".{p.stem}.{os.getpid()}.partial{p.suffix or '.mp4'}"))
         self.fps = fps
         self.writer = None
 
@@ -63,7 +68,7 @@ class VideoWriter:
         if self.writer is None:
             h, w = canvas.shape[:2]
             Path(self.path).parent.mkdir(parents=True, exist_ok=True)
-            self.writer = cv2.VideoWriter(self.path, cv2.VideoWriter_fourcc(*"mp4v"), self.fps, (w, h))
+            self.writer = cv2.VideoWriter(self.tmp_path, cv2.VideoWriter_fourcc(*"mp4v"), self.fps, (w, h))
             if not self.writer.isOpened():
                 raise RuntimeError(f"cannot open a video writer for {self.path}")
             self.size = (w, h)
@@ -72,5 +77,8 @@ class VideoWriter:
         self.writer.write(cv2.cvtColor(canvas, cv2.COLOR_RGB2BGR))
 
     def close(self) -> None:
+        """Finish the file and move it onto the asked path."""
         if self.writer is not None:
             self.writer.release()
+            self.writer = None
+            os.replace(self.tmp_path, self.path)

@@ -50,6 +50,21 @@ def test_run_video(tmp_path):
     n, w, h = int(cap.get(cv2.CAP_PROP_FRAME_COUNT)), int(cap.get(3)), int(cap.get(4))
     assert n == 4 and w > 2 * h  # camera + top-down side by side; 3 steps and the end state
     assert (tmp_path / "ep_trajectories.png").exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ep.mp4", "ep_trajectories.png"]  # no temporary left
+
+
+def test_video_appears_under_its_name_only_when_closed(tmp_path):
+    pytest.importorskip("cv2")
+    from closed_loop.video import VideoWriter
+
+    out = tmp_path / "v.mp4"
+    w = VideoWriter(out, 10.0)
+    for _ in range(3):
+        w.add(None, None, np.zeros((60, 120, 3), np.uint8), ["line"])
+    # while it is written (or after a kill) only a hidden temporary exists
+    assert not out.exists() and len(list(tmp_path.glob(".v.*.partial.mp4"))) == 1
+    w.close()
+    assert out.stat().st_size > 0 and not list(tmp_path.glob(".v.*"))
 
 
 @pytest.fixture(scope="module")
