@@ -8,7 +8,8 @@ six sampled corridors). Without --checkpoint the shipped ContourDiff checkpoint 
 baselines default to the shipped baseline checkpoints when they exist.
 
 - methods.<m>: Table I (ContourDiff base sampler vs the baselines): iou (mean over K samples),
-  best_of_k_iou, obstacle_overlap, offroad_overlap, empty (empty predictions), frames.
+  best_of_k_iou, obstacle_overlap, offroad_overlap, empty (empty predictions), frames, and
+  scenarios.<class>.iou (with frames) for the same comparison per scenario class.
 - variants.<v>: Table II, the same keys, and variants.<v>.scenarios.<class>: Table III
   (iou, dd_mean, dd_std, dd_extent).
   base: unconditioned, from noise; obstacle_guidance: + guidance by the frame's obstacle mask;
@@ -77,6 +78,14 @@ def markdown(res: dict) -> str:
     for m, r in res["methods"].items():
         lines.append(f"| {m} | {f(r['iou'])} | {f(r['best_of_k_iou'])} | {f(r['obstacle_overlap'])} | "
                      f"{f(r['offroad_overlap'])} | {r['empty']} |")
+    scm = sorted({s for r in res["methods"].values() for s in r.get("scenarios", {})})
+    if scm:
+        lines += ["", "IoU per scenario class (frames):", "",
+                  "| method | " + " | ".join(scm) + " |", "|---|" + "---|" * len(scm)]
+        for m, r in res["methods"].items():
+            sc = r.get("scenarios", {})
+            lines.append(f"| {m} | " + " | ".join(
+                f"{f(sc[s]['iou'])} ({sc[s]['frames']})" if s in sc else "n/a" for s in scm) + " |")
     lines += ["", "## Table II: ContourDiff sampling variants", "",
               "| variant | IoU | best-of-K IoU | obstacle overlap | off-road overlap | empty |", "|---|---|---|---|---|---|"]
     for v, r in res["variants"].items():
@@ -167,9 +176,9 @@ def evaluate(data_dir: str, out_json: str, checkpoint: str | None = None, segmen
                                       colours=[(255, 60, 60), (60, 160, 255), (255, 220, 0), (255, 0, 255),
                                                (0, 255, 160), (255, 140, 0), (255, 255, 255)]))
     variants = {v: summarize(r) for v, r in rows.items()}
-    methods = {"contourdiff": {kk: vv for kk, vv in variants["base"].items() if kk != "scenarios"}}
+    methods = {"contourdiff": dict(variants["base"])}
     for m, r in mrows.items():
-        methods[m] = {kk: vv for kk, vv in summarize(r).items() if kk != "scenarios"}
+        methods[m] = summarize(r)
     per_cmd = {c: {"accuracy": a[0] / a[1] if a[1] else float("nan"), "frames": a[1] // k,
                    "accuracy_all": a[2] / a[3] if a[3] else float("nan"), "frames_all": a[3] // k}
                for c, a in acc.items()}

@@ -22,6 +22,10 @@ def test_evaluate_writes_the_paper_tables(tiny_dataset, tmp_path):
     res = json.loads(out.read_text())
     assert res["frames"] == 3
     assert set(KEYS) <= set(res["methods"]["contourdiff"])
+    for m, r in res["methods"].items():  # Table I per scenario class: the frames add up, the base sampler's IoU
+        assert sum(s["frames"] for s in r["scenarios"].values()) == r["frames"] == 3
+    assert res["methods"]["contourdiff"]["scenarios"] == res["variants"]["base"]["scenarios"]
+    assert "IoU per scenario class" in out.with_suffix(".md").read_text()
     for v in VARIANTS:
         r = res["variants"][v]
         assert set(KEYS) <= set(r) and r["scenarios"]
