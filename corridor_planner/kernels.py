@@ -169,6 +169,22 @@ def project_local(p: np.ndarray, s0: np.ndarray, C: np.ndarray, S: np.ndarray, D
     return s_out, e_out
 
 
+@numba.njit(cache=True)
+def _nearest_node(px, py, C, start, stop, stride):
+    """The node of C (indices range(start, stop, stride) clipped to the line) nearest (px, py), by
+    np.argmin's rule: the first minimum, or the first NaN distance."""
+    nS = C.shape[0]
+    best, i = np.inf, -1
+    for o in range(start, stop, stride):
+        c = min(max(o, 0), nS - 1)
+        dd = (px - C[c, 0]) ** 2 + (py - C[c, 1]) ** 2
+        if math.isnan(dd):
+            return c
+        if i < 0 or dd < best:
+            best, i = dd, c
+    return i
+
+
 @numba.njit("Tuple((float64[:], float64[:]))(float64[:, :], Array(float64, 2, 'A', readonly=True), "
              "Array(float64, 1, 'A', readonly=True), float64[:], boolean, float64)", cache=True)
 def project_global(p: np.ndarray, C: np.ndarray, S: np.ndarray, s_guess: np.ndarray, use_guess: bool,
@@ -196,24 +212,9 @@ def project_global(p: np.ndarray, C: np.ndarray, S: np.ndarray, s_guess: np.ndar
                 if dd < best:
                     best, ic = dd, c
         if ic < 0:
-            for c in range(0, nS, step):
-                dd = (px - C[c, 0]) ** 2 + (py - C[c, 1]) ** 2
-                if math.isnan(dd):
-                    ic = c
-                    break
-                if ic < 0 or dd < best:
-                    best, ic = dd, c
-        i = ic
-        if step > 1:  # fine pass over the nodes around the coarse one
-            i = -1
-            for o in range(-step, step + 1):
-                c = min(max(ic + o, 0), nS - 1)
-                dd = (px - C[c, 0]) ** 2 + (py - C[c, 1]) ** 2
-                if math.isnan(dd):
-                    i = c
-                    break
-                if i < 0 or dd < best:
-                    best, i = dd, c
+            ic = _nearest_node(px, py, C, 0, nS, step)
+        # fine pass over the nodes around the coarse one
+        i = _nearest_node(px, py, C, ic - step, ic + step + 1, 1) if step > 1 else ic
         bd, bs, be = np.inf, np.nan, np.nan
         for jj in range(2):
             j = max(i - 1, 0) if jj == 0 else min(i, nS - 2)
