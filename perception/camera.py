@@ -13,7 +13,9 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass, field
+from functools import cached_property
 
+import numba
 import numpy as np
 
 # rows: camera x (right), y (down), z (forward) expressed in the body (ISO) frame
@@ -168,6 +170,45 @@ class PinholeCamera:
         return cls(Intrinsics(**d["intrinsics"]), Mount(**d["mount"]), d.get("name", "camera"))
 
 
+@numba.njit("float64[:, :](float64[:, :], int64[:], float64[:, :])", cache=True)
+def _camera_rays(px, idx, intr):
+    """Stitched pixels (N, 2) of camera idx (N,) -> un-normalised ray directions (N, 3) in that
+    camera's frame ((u - offset - cx) / fx, (v - cy) / fy, 1); intr rows: fx, fy, cx, cy, offset."""
+    n = px.shape[0]
+    d = np.empty((n, 3))
+    for q in range(n):
+        k = intr[idx[q]]
+        d[q, 0] = ((px[q, 0] - k[4]) - k[2]) / k[0]
+        d[q, 1] = ((px[q, 1] - 0.0) - k[3]) / k[1]
+        d[q, 2] = 1.0
+    return d
+
+
+@numba.njit("Tuple((float64[:, :], boolean[:]))(float64[:, :], int64[:], float64[:, :], float64, boolean)",
+            cache=True)
+def _ground_hits(d, idx, pos, max_range, clip):
+    """Ego-frame ray directions d (N, 3) (not yet unit) from the camera positions pos[idx] ->
+    (ground points (N, 2), valid (N,)): PinholeCamera.backproject's steps in its order of operations."""
+    n = d.shape[0]
+    out = np.empty((n, 2))
+    valid = np.zeros(n, dtype=np.bool_)
+    for q in range(n):
+        nrm = math.sqrt(d[q, 0] * d[q, 0] + d[q, 1] * d[q, 1] + d[q, 2] * d[q, 2])
+        dx, dy, dz = d[q, 0] / nrm, d[q, 1] / nrm, d[q, 2] / nrm
+        c = pos[idx[q]]
+        s = -c[2] / dz if dz < -1e-9 else np.inf
+        horiz = math.sqrt(dx * dx + dy * dy)
+        ok = math.isfinite(s) and s * horiz <= max_range
+        valid[q] = ok
+        if ok:
+            out[q, 0], out[q, 1] = c[0] + s * dx, c[1] + s * dy
+        elif clip:
+            out[q, 0], out[q, 1] = c[0] + max_range * dx / horiz, c[1] + max_range * dy / horiz
+        else:
+            out[q, 0], out[q, 1] = np.nan, np.nan
+    return out, valid
+
+
 def _as_points3(points: np.ndarray) -> np.ndarray:
     p = np.asarray(points, dtype=np.float64)
     if p.ndim == 0 or p.shape[-1] not in (2, 3):
@@ -229,21 +270,31 @@ class CameraRig:
             valid |= ok
         return out, valid
 
+    @cached_property
+    def _backproject_data(self):
+        """Per camera: (fx, fy, cx, cy, u offset), R_cam_from_ego (3, 3) and the position (3,)."""
+        intr = np.array([[c.intrinsics.fx, c.intrinsics.fy, c.intrinsics.cx, c.intrinsics.cy, float(off)]
+                         for c, off in zip(self.cameras, self.offsets)])
+        return intr, [c.R_cam_from_ego for c in self.cameras], np.array([c.position for c in self.cameras])
+
     def backproject(self, pixels: np.ndarray, max_range: float = 80.0,
                     clip: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """pixels: (N, 2) in the stitched image -> (points_ego (N, 2) m on the ground, valid (N,)).
 
-        See PinholeCamera.backproject for validity and clipping.
+        See PinholeCamera.backproject for validity and clipping. The same maths as the cameras'
+        own backproject, bit for bit (the rotation of each camera's rays stays one numpy product
+        over that camera's pixels); the per-pixel steps before and after it run compiled.
         """
-        px = np.asarray(pixels, dtype=np.float64).reshape(-1, 2)
+        px = np.ascontiguousarray(pixels, dtype=np.float64).reshape(-1, 2)
         idx = self.camera_index(px[:, 0])
-        out = np.full((len(px), 2), np.nan)
-        valid = np.zeros(len(px), dtype=bool)
-        for i, (cam, off) in enumerate(zip(self.cameras, self.offsets)):
+        intr, rots, pos = self._backproject_data
+        d_cam = _camera_rays(px, idx, intr)
+        d = np.empty_like(d_cam)
+        for i, R in enumerate(rots):
             sel = idx == i
             if sel.any():
-                out[sel], valid[sel] = cam.backproject(px[sel] - [off, 0.0], max_range, clip)
-        return out, valid
+                d[sel] = d_cam[sel] @ R
+        return _ground_hits(d, idx, pos, float(max_range), bool(clip))
 
     def to_dict(self) -> dict:
         return {"cameras": [c.to_dict() for c in self.cameras]}

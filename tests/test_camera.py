@@ -108,3 +108,37 @@ def test_near_plane_clipping_keeps_the_visible_part():
     uv = np.rint(px[ok]).astype(int)
     uv = uv[(uv[:, 0] >= 0) & (uv[:, 0] < 128) & (uv[:, 1] >= 0) & (uv[:, 1] < 96)]
     assert m[uv[:, 1], uv[:, 0]].mean() > 0.999
+
+
+def _rig_backproject_reference(rig: CameraRig, pixels, max_range, clip):
+    """The rig's back-projection as it was before it was compiled: each camera's own numpy
+    backproject over the pixels it owns."""
+    px = np.asarray(pixels, dtype=np.float64).reshape(-1, 2)
+    idx = rig.camera_index(px[:, 0])
+    out = np.full((len(px), 2), np.nan)
+    valid = np.zeros(len(px), dtype=bool)
+    for i, (cam, off) in enumerate(zip(rig.cameras, rig.offsets)):
+        sel = idx == i
+        if sel.any():
+            out[sel], valid[sel] = cam.backproject(px[sel] - [off, 0.0], max_range, clip)
+    return out, valid
+
+
+@pytest.mark.parametrize("rig", [default_rig(), CameraRig((carla_camera(),))], ids=["default", "carla"])
+def test_rig_backproject_is_bit_identical_to_the_cameras_numpy_maths(rig):
+    rng = np.random.default_rng(5)
+    H, W = rig.height, rig.width
+    vv, uu = np.mgrid[0:H, 0:W]
+    grid = np.stack([uu.ravel(), vv.ravel()], 1).astype(np.float64)  # every pixel (the front camera's table)
+    rand = np.stack([rng.uniform(-3, W + 3, 4000), rng.uniform(-3, H + 3, 4000)], 1)  # off the image too
+    seams = np.stack([np.repeat(np.cumsum([c.intrinsics.width for c in rig.cameras]) - 0.5, 50),
+                      rng.uniform(0, H, 50 * len(rig.cameras))], 1)
+    n_valid = n_invalid = 0
+    for px in (grid, rand, seams, rand[:1], np.array([[np.nan, 5.0], [3.0, np.nan]])):
+        for max_range, clip in ((60.0, True), (80.0, False), (15.0, True)):
+            got, ok = rig.backproject(px, max_range, clip)
+            ref, ok_ref = _rig_backproject_reference(rig, px, max_range, clip)
+            assert np.array_equal(ok, ok_ref)
+            assert np.array_equal(got, ref, equal_nan=True)
+            n_valid, n_invalid = n_valid + int(ok_ref.sum()), n_invalid + int((~ok_ref).sum())
+    assert n_valid > 1000 and n_invalid > 1000  # ground hits, and rays above the horizon or beyond range
