@@ -30,6 +30,7 @@ from shapely.geometry import Polygon, box
 
 from perception.camera import CameraRig
 from perception.contour import to_pixels
+from perception.manoeuvre import densify_ring
 from perception.labels import EGO_LENGTH, EGO_WIDTH
 
 
@@ -126,17 +127,6 @@ def _repair(poly: Polygon, point: np.ndarray, min_hole_area: float = 1.0) -> Pol
     return _drop_small_holes(poly, min_hole_area)
 
 
-def _densify(ring: np.ndarray, step: float) -> np.ndarray:
-    """Closed ring (K, 2) without closing point -> densified ring, edges no longer than `step`."""
-    nxt = np.roll(ring, -1, axis=0)
-    seg = np.linalg.norm(nxt - ring, axis=1)
-    n = np.maximum(1, np.ceil(seg / step).astype(int))
-    idx = np.repeat(np.arange(len(ring)), n)
-    start = np.cumsum(n) - n
-    frac = (np.arange(int(n.sum())) - start[idx]) / n[idx]
-    return ring[idx] + frac[:, None] * (nxt[idx] - ring[idx])
-
-
 def _distinct_rows_below_3(r: np.ndarray) -> bool:
     """Whether the (K, 2) array has fewer than 3 distinct rows (len(np.unique(r, axis=0)) < 3
     without the sort)."""
@@ -195,7 +185,7 @@ def backproject_contour(rig: CameraRig, contour: np.ndarray,
                 return GroundPolygon(False, "empty_after_repair")
     ppoly = shapely.geometry.polygon.orient(ppoly, 1.0)
     ring = np.asarray(ppoly.exterior.coords)[:-1]
-    ring = _densify(ring, cfg.densify_px)
+    ring = densify_ring(ring, float(cfg.densify_px))
     # keep inside the image horizontally (the stitched image has no wrap-around)
     ring[:, 0] = np.clip(ring[:, 0], -0.5, W - 0.5)
     ring[:, 1] = np.clip(ring[:, 1], -0.5, H - 0.5)

@@ -330,6 +330,31 @@ class Caster:
                           float(max_t))
 
 
+@numba.njit("float64[:, :](Array(float64, 2, 'A', readonly=True), float64)", cache=True)
+def densify_ring(ring: np.ndarray, step: float) -> np.ndarray:
+    """Closed ring (K, 2) without its closing point -> the same ring with every edge (the last one
+    back to the start included) cut into ceil(length / step) equal pieces (at least one), pixels or
+    metres alike. Used before a back-projection so that the ground outline follows the seams
+    between cameras and the horizon."""
+    K = ring.shape[0]
+    n = np.empty(K, dtype=np.int64)
+    for k in range(K):
+        j = k + 1 if k + 1 < K else 0
+        dx, dy = ring[j, 0] - ring[k, 0], ring[j, 1] - ring[k, 1]
+        n[k] = int(max(1.0, math.ceil(math.sqrt(dx * dx + dy * dy) / step)))
+    out = np.empty((int(n.sum()), 2))
+    q = 0
+    for k in range(K):
+        j = k + 1 if k + 1 < K else 0
+        ax, ay = ring[k, 0], ring[k, 1]
+        dx, dy = ring[j, 0] - ax, ring[j, 1] - ay
+        for i in range(n[k]):
+            f = i / n[k]
+            out[q, 0], out[q, 1] = ax + f * dx, ay + f * dy
+            q += 1
+    return out
+
+
 def smooth_polyline(pts: np.ndarray, window: int) -> np.ndarray:
     """Moving average along a polyline (K, 2), first point fixed, window shrinking at the ends."""
     if window <= 1 or len(pts) < 3:
@@ -432,11 +457,7 @@ def ground_polygon(contour: np.ndarray, rig: CameraRig, max_range_m: float = 60.
         return None
     ring = np.asarray(shapely.geometry.polygon.orient(pp, 1.0).exterior.coords)[:-1]
     if densify_px > 0 and len(ring) >= 2:
-        nxt = np.roll(ring, -1, axis=0)
-        n = np.maximum(1, np.ceil(np.linalg.norm(nxt - ring, axis=1) / densify_px).astype(int))
-        idx = np.repeat(np.arange(len(ring)), n)
-        frac = (np.arange(int(n.sum())) - (np.cumsum(n) - n)[idx]) / n[idx]
-        ring = ring[idx] + frac[:, None] * (nxt[idx] - ring[idx])
+        ring = densify_ring(ring, float(densify_px))
     ring[:, 0] = np.clip(ring[:, 0], -0.5, rig.width - 0.5)
     ring[:, 1] = np.clip(ring[:, 1], -0.5, rig.height - 0.5)
     pts, valid = rig.backproject(ring, max_range=max_range_m, clip=True)

@@ -327,3 +327,34 @@ def test_the_compiled_march_equals_the_python_loop():
                     assert got.shape == ref.shape and np.array_equal(got, ref) and h1 == h2
                     n += 1
     assert n > 150
+
+
+def _densify_numpy(ring, step):
+    """The numpy densification the compiled densify_ring replaced (in both the planner's
+    back-projection and the classifier's ground polygon), kept as the reference."""
+    nxt = np.roll(ring, -1, axis=0)
+    seg = np.linalg.norm(nxt - ring, axis=1)
+    n = np.maximum(1, np.ceil(seg / step).astype(int))
+    idx = np.repeat(np.arange(len(ring)), n)
+    start = np.cumsum(n) - n
+    frac = (np.arange(int(n.sum())) - start[idx]) / n[idx]
+    return ring[idx] + frac[:, None] * (nxt[idx] - ring[idx])
+
+
+def test_densify_ring_is_bit_identical_to_the_numpy_version():
+    from perception.manoeuvre import densify_ring
+
+    rng = np.random.default_rng(9)
+    for _ in range(300):
+        k = int(rng.integers(2, 60))
+        ring = rng.uniform(-5, 400, (k, 2))
+        if rng.random() < 0.3:
+            ring[1] = ring[0]  # a zero-length edge: one piece
+        for step in (0.7, 2.0, 13.0):
+            got = densify_ring(ring, step)
+            ref = _densify_numpy(ring, step)
+            assert got.shape == ref.shape and np.array_equal(got, ref)
+    ro = np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 4.0]])
+    ro.setflags(write=False)  # shapely's coordinate arrays are read-only
+    assert np.array_equal(densify_ring(ro, 2.0), _densify_numpy(ro, 2.0))
+    assert len(densify_ring(ro, 2.0)) == 5 + 2 + 6  # ceil(10/2) + ceil(4/2) + ceil(10.77/2)
