@@ -15,7 +15,9 @@ Candidate sources:
 - `plan_from_polygons(polygons, command, speed=...)`: ground polygons (ego frame) directly.
 
 A planner object keeps what must last across frames: the loaded model, the mode selector's
-hysteresis and kept corridor, the MPC's warm start and the last applied control. Nothing here raises on a bad corridor
+hysteresis and kept corridor, the MPC's warm start, the last applied control and the progress of a
+lane change (`PlannerConfig.lane_change_done_m`: a change_lane_* command is one lane change, then
+the planner keeps the new lane; `Plan.info["command_planned"]` says which command was planned for). Nothing here raises on a bad corridor
 or a failed solve: the Plan's status says what happened (a braking trajectory when needed). Bad
 *inputs* (image shape/dtype, NaN speed, unknown command) raise ValueError.
 """
@@ -65,6 +67,13 @@ class PlannerConfig:
     # car; sets corridor.repair_deficit_per_m = repair_px / f (f: the rig's focal length, px). 0: off
     repair_px: float = 0.0
     frame_dt_s: float = 0.1  # assumed time between calls when `elapsed_s` is not given
+    # a change_lane_* command is carried out once the ego has moved this far (m) towards the
+    # command's side since the call the command began with (odometry: ego_motion, or the previous
+    # plan followed; measured across the ego frame of that first call, so it assumes a straight
+    # road over the manoeuvre). From then on the planner keeps the lane it is in: it plans (and
+    # samples) for follow_lane until the command changes. None: a lane-change command holds for
+    # ever, and a persistent one goes on across lane after lane
+    lane_change_done_m: float | None = 3.5
     min_target_speed_mps: float = 3.0  # target_speed=None holds max(speed, this)
     max_speed_mps: float = 60.0  # larger |speed| is rejected as a bad input
     # the model (plan(image, ...)): K samples, of them template_samples unconditioned from the
@@ -255,6 +264,7 @@ class CorridorPlanner:
         self.mpc = MPC(config.mpc, config.backend)
         self._last_plan: Plan | None = None
         self._u_prev = np.zeros(2)
+        self._lane_change: tuple[str, np.ndarray, bool] | None = None  # (command, pose since its start, done)
 
     # ---- the model ------------------------------------------------------------------------------
     def _adopt_policy_rig(self):
@@ -317,6 +327,7 @@ class CorridorPlanner:
         self.mpc.reset()
         self._last_plan = None
         self._u_prev = np.zeros(2)
+        self._lane_change = None
 
     # ---- validation ---------------------------------------------------------------------------
     def validate_image(self, image) -> np.ndarray:
@@ -374,11 +385,14 @@ class CorridorPlanner:
             load_ms = _ms(tl)
         image = self.validate_image(image)
         self.validate_speed(speed)
+        # the command to sample for (a lane change already carried out keeps the lane)
+        elapsed = self._elapsed(elapsed_s)
+        planned = self._lane_change_step(cmd, self._motion(elapsed, ego_motion))[1]
         t1 = time.perf_counter()
         if self.corridor_source is not None:
-            contours = self.corridor_source(image, cmd)
+            contours = self.corridor_source(image, planned)
         else:
-            contours = self.sample_contours(image, cmd)
+            contours = self.sample_contours(image, planned)
         sample_ms = _ms(t1)
         self._frame += 1
         plan = self.plan_from_contours(contours, cmd, speed=speed, target_speed=target_speed,
@@ -453,6 +467,32 @@ class CorridorPlanner:
                           {"validate": _ms(t0), "backproject": 0.0}, t0, repair_width)
 
     # ---- the pipeline -------------------------------------------------------------------------
+    def _elapsed(self, elapsed_s) -> float:
+        elapsed = self.cfg.frame_dt_s if elapsed_s is None else float(elapsed_s)
+        if not math.isfinite(elapsed) or elapsed < 0:
+            raise ValueError(f"elapsed_s must be finite and >= 0, got {elapsed_s!r}")
+        return elapsed
+
+    def _lane_change_step(self, cmd: str, motion) -> tuple[tuple[str, np.ndarray, bool] | None, str]:
+        """(the lane-change state after this call, the command to plan for). Pure: `_plan` keeps
+        the state. The pose (x, y, yaw) is the ego's in the ego frame of the lane change's first
+        call, moved by each call's motion (dx, dy, dyaw: the pose in the previous call's frame)."""
+        lim = self.cfg.lane_change_done_m
+        if lim is None or not cmd.startswith("change_lane"):
+            return None, cmd
+        st = self._lane_change
+        if st is None or st[0] != cmd:
+            st = (cmd, np.zeros(3), False)  # a lane change begins with this call
+        elif motion is not None and not st[2]:
+            x, y, h = st[1]
+            dx, dy, dh = motion
+            c, sn = math.cos(h), math.sin(h)
+            st = (cmd, np.array([x + c * dx - sn * dy, y + sn * dx + c * dy, h + dh]), False)
+        side = 1.0 if cmd == "change_lane_left" else -1.0
+        done = st[2] or side * float(st[1][1]) >= lim
+        st = (cmd, st[1], done)
+        return st, ("follow_lane" if done else cmd)
+
     def _motion(self, elapsed: float, ego_motion):
         if ego_motion is not None:
             m = tuple(float(x) for x in ego_motion)
@@ -472,10 +512,10 @@ class CorridorPlanner:
         if cfg.repair_px > 0.0:
             f = max(c.intrinsics.fx for c in self.rig.cameras)
             ccfg = replace(ccfg, repair_deficit_per_m=float(cfg.repair_px) / f)
-        elapsed = cfg.frame_dt_s if elapsed_s is None else float(elapsed_s)
-        if not math.isfinite(elapsed) or elapsed < 0:
-            raise ValueError(f"elapsed_s must be finite and >= 0, got {elapsed_s!r}")
+        elapsed = self._elapsed(elapsed_s)
         motion = self._motion(elapsed, ego_motion)
+        given = cmd
+        self._lane_change, cmd = self._lane_change_step(given, motion)
         v_plan = max(0.0, v)
         target = max(v_plan, cfg.min_target_speed_mps) if vt is None else max(0.0, vt)
         # corridors and manoeuvres
@@ -554,13 +594,15 @@ class CorridorPlanner:
             img = np.full((N_POINTS, 2), np.nan, np.float32)
         timings["output"] = _ms(t1)
         timings["total"] = _ms(t0)
-        plan = Plan(res.states, res.controls, res.times, ground, img, cands, status, timings, cmd,
+        plan = Plan(res.states, res.controls, res.times, ground, img, cands, status, timings, given,
                     selected=sel.index, selection=sel.mode, mpc_status=res.status, footprint_depth_m=depth,
                     info={"solver_status": res.solver_status, "iterations": res.iterations,
                           "sqp_iterations": res.sqp_iterations, "solve_ms": res.solve_ms,
                           "max_slack_m": res.max_slack_m, "kept_frames": sel.kept_frames,
                           "stop_cap_m": sel.stop_cap_m, "own_length_m": sel.own_length_m,
-                          "target_speed": target, "backend": res.backend, **res.info})
+                          "target_speed": target, "backend": res.backend, "command_planned": cmd,
+                          "lane_change_lateral_m": None if self._lane_change is None else
+                          float(self._lane_change[1][1]), **res.info})
         self._last_plan = plan
         self._u_prev = res.controls[0].copy()
         return plan

@@ -170,3 +170,46 @@ def test_braking_fallbacks_are_held_only_in_the_hold_brake_contexts(rig, contour
     for ctx in ("intersection", "multi_lane", None):
         pl.plan_from_contours(contours, "go_straight", speed=8.0, context=ctx)
     assert seen == [False, None, None]
+
+
+def test_a_lane_change_command_is_one_lane_change(rig, contours):
+    """change_lane_* is carried out once the ego has moved lane_change_done_m towards its side
+    (odometry); then the planner samples and selects for follow_lane until the command changes."""
+    asked = []
+    pl = CorridorPlanner(rig, corridor_source=lambda image, command: (asked.append(command), contours)[1])
+    lim = pl.cfg.lane_change_done_m
+    assert lim == 3.5
+    step = (2.0, 0.6, 0.0)  # 2 m ahead, 0.6 m left per call, heading unchanged
+    planned, lateral = [], []
+    for _ in range(10):
+        p = pl.plan(_image(rig), "change_lane_left", speed=8.0, ego_motion=step)
+        planned.append(p.info["command_planned"])
+        lateral.append(p.info["lane_change_lateral_m"])
+        assert p.command == "change_lane_left"  # the command asked stays on the plan
+    # the first call starts the lane change at 0; six calls later the ego is 3.6 m across
+    assert lateral[:7] == pytest.approx([0.0, 0.6, 1.2, 1.8, 2.4, 3.0, 3.6])
+    assert planned == ["change_lane_left"] * 6 + ["follow_lane"] * 4
+    assert asked == planned  # the model (here the corridor source) is asked for the planned command
+    # moving back (or on) does not undo it; a new command starts afresh
+    p = pl.plan(_image(rig), "change_lane_left", speed=8.0, ego_motion=(2.0, -3.0, 0.0))
+    assert p.info["command_planned"] == "follow_lane"
+    pl.plan(_image(rig), "follow_lane", speed=8.0, ego_motion=step)
+    p = pl.plan(_image(rig), "change_lane_left", speed=8.0, ego_motion=step)
+    assert p.info["command_planned"] == "change_lane_left" and p.info["lane_change_lateral_m"] == 0.0
+    # the lateral offset is measured across the frame the lane change began in: a yawed ego that
+    # drives straight ahead in its own frame moves sideways in that frame
+    pl2 = CorridorPlanner(rig, corridor_source=lambda image, command: contours)
+    pl2.plan(_image(rig), "change_lane_right", speed=8.0)
+    pl2.plan(_image(rig), "change_lane_right", speed=8.0, ego_motion=(0.0, 0.0, -math.pi / 2))
+    p = pl2.plan(_image(rig), "change_lane_right", speed=8.0, ego_motion=(4.0, 0.0, 0.0))
+    assert p.info["lane_change_lateral_m"] == pytest.approx(-4.0) and p.info["command_planned"] == "follow_lane"
+    # off: the command holds
+    from dataclasses import replace
+
+    from corridor_planner import PlannerConfig
+
+    pl3 = CorridorPlanner(rig, replace(PlannerConfig(), lane_change_done_m=None),
+                          corridor_source=lambda image, command: contours)
+    for _ in range(8):
+        p = pl3.plan(_image(rig), "change_lane_left", speed=8.0, ego_motion=step)
+    assert p.info["command_planned"] == "change_lane_left" and p.info["lane_change_lateral_m"] is None
