@@ -359,27 +359,68 @@ def smooth_polyline(pts: np.ndarray, window: int) -> np.ndarray:
     """Moving average along a polyline (K, 2), first point fixed, window shrinking at the ends."""
     if window <= 1 or len(pts) < 3:
         return pts
-    half = window // 2
-    c = np.concatenate([np.zeros((1, 2)), np.cumsum(pts, 0)], 0)
-    idx = np.arange(len(pts))
-    h = np.minimum(half, np.minimum(idx, len(pts) - 1 - idx))
-    out = (c[idx + h + 1] - c[idx - h]) / (2 * h + 1)[:, None]
-    out[0] = pts[0]
+    return _smooth_kernel(np.ascontiguousarray(pts, dtype=np.float64), int(window) // 2)
+
+
+@numba.njit("float64[:, :](Array(float64, 2, 'A', readonly=True), int64)", cache=True)
+def _smooth_kernel(pts, half):
+    """smooth_polyline's running sums (the same sums, in the same order, as a cumsum)."""
+    K = pts.shape[0]
+    c = np.zeros((K + 1, 2))
+    for i in range(K):
+        c[i + 1, 0] = c[i, 0] + pts[i, 0]
+        c[i + 1, 1] = c[i, 1] + pts[i, 1]
+    out = np.empty((K, 2))
+    for i in range(K):
+        h = min(half, min(i, K - 1 - i))
+        out[i, 0] = (c[i + h + 1, 0] - c[i - h, 0]) / (2 * h + 1)
+        out[i, 1] = (c[i + h + 1, 1] - c[i - h, 1]) / (2 * h + 1)
+    out[0, 0], out[0, 1] = pts[0, 0], pts[0, 1]
     return out
 
 
 def resample_polyline(pts: np.ndarray, ds: float) -> tuple[np.ndarray, np.ndarray]:
     """Polyline (K, 2) -> (s (S,), points (S, 2)) every ds metres of arc length (last point kept)."""
-    seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
-    keep = np.concatenate([[True], seg > 1e-9])
-    pts = pts[keep]
-    cum = np.concatenate([[0.0], np.cumsum(seg[seg > 1e-9])])
-    if cum[-1] <= 0:
-        return np.zeros(1), pts[:1]
-    s = np.arange(0.0, cum[-1], ds)
-    if cum[-1] - s[-1] > 1e-6:
-        s = np.append(s, cum[-1])
-    return s, np.stack([np.interp(s, cum, pts[:, 0]), np.interp(s, cum, pts[:, 1])], 1)
+    p = np.ascontiguousarray(pts, dtype=np.float64).reshape(-1, 2)
+    if len(p) == 0:
+        raise ValueError("resample_polyline needs at least one point")
+    return _resample_kernel(p, float(ds))
+
+
+@numba.njit("Tuple((float64[:], float64[:, :]))(Array(float64, 2, 'A', readonly=True), float64)", cache=True)
+def _resample_kernel(pts, ds):
+    """resample_polyline: repeated points dropped, arc lengths summed in order, np.interp."""
+    K = pts.shape[0]
+    keep = np.ones(K, np.bool_)
+    seg = np.empty(max(K - 1, 0))
+    for i in range(K - 1):
+        dx, dy = pts[i + 1, 0] - pts[i, 0], pts[i + 1, 1] - pts[i, 1]
+        seg[i] = math.sqrt(dx * dx + dy * dy)
+        keep[i + 1] = seg[i] > 1e-9
+    n = int(keep.sum())
+    P = np.empty((n, 2))
+    cum = np.empty(n)
+    j = 0
+    acc = 0.0
+    for i in range(K):
+        if keep[i]:
+            if j > 0:
+                acc = acc + seg[i - 1]
+            P[j, 0], P[j, 1] = pts[i, 0], pts[i, 1]
+            cum[j] = acc
+            j += 1
+    if cum[n - 1] <= 0:
+        return np.zeros(1), P[:1].copy()
+    s = np.arange(0.0, cum[n - 1], ds)
+    if cum[n - 1] - s[-1] > 1e-6:
+        s2 = np.empty(len(s) + 1)
+        s2[:-1] = s
+        s2[-1] = cum[n - 1]
+        s = s2
+    out = np.empty((len(s), 2))
+    out[:, 0] = np.interp(s, cum, P[:, 0])
+    out[:, 1] = np.interp(s, cum, P[:, 1])
+    return s, out
 
 
 def march_centre_line(a: np.ndarray, b: np.ndarray, start=(0.0, 0.0, 0.0), *, step_m: float = 1.0,

@@ -358,3 +358,57 @@ def test_densify_ring_is_bit_identical_to_the_numpy_version():
     ro.setflags(write=False)  # shapely's coordinate arrays are read-only
     assert np.array_equal(densify_ring(ro, 2.0), _densify_numpy(ro, 2.0))
     assert len(densify_ring(ro, 2.0)) == 5 + 2 + 6  # ceil(10/2) + ceil(4/2) + ceil(10.77/2)
+
+
+def _smooth_numpy(pts, window):
+    """The numpy smooth_polyline the compiled one replaced, kept as the reference."""
+    if window <= 1 or len(pts) < 3:
+        return pts
+    half = window // 2
+    c = np.concatenate([np.zeros((1, 2)), np.cumsum(pts, 0)], 0)
+    idx = np.arange(len(pts))
+    h = np.minimum(half, np.minimum(idx, len(pts) - 1 - idx))
+    out = (c[idx + h + 1] - c[idx - h]) / (2 * h + 1)[:, None]
+    out[0] = pts[0]
+    return out
+
+
+def _resample_numpy(pts, ds):
+    """The numpy resample_polyline the compiled one replaced, kept as the reference."""
+    seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+    keep = np.concatenate([[True], seg > 1e-9])
+    pts = pts[keep]
+    cum = np.concatenate([[0.0], np.cumsum(seg[seg > 1e-9])])
+    if cum[-1] <= 0:
+        return np.zeros(1), pts[:1]
+    s = np.arange(0.0, cum[-1], ds)
+    if cum[-1] - s[-1] > 1e-6:
+        s = np.append(s, cum[-1])
+    return s, np.stack([np.interp(s, cum, pts[:, 0]), np.interp(s, cum, pts[:, 1])], 1)
+
+
+def test_resample_and_smooth_are_bit_identical_to_the_numpy_versions():
+    from perception.manoeuvre import resample_polyline, smooth_centre_line, smooth_polyline
+
+    rng = np.random.default_rng(21)
+    n_dup = 0
+    for _ in range(1500):
+        k = int(rng.integers(1, 90))
+        pts = np.cumsum(rng.normal(0, 1, (k, 2)) + [1.0, 0.0], 0)
+        if k > 3 and rng.random() < 0.3:
+            pts[2] = pts[1]  # a repeated point is dropped
+            n_dup += 1
+        for ds in (1.0, 0.5, 0.37):
+            s, p = resample_polyline(pts, ds)
+            s_ref, p_ref = _resample_numpy(pts, ds)
+            assert np.array_equal(s, s_ref) and np.array_equal(p, p_ref)
+        for w in (1, 3, 4, 7):
+            assert np.array_equal(smooth_polyline(pts, w), _smooth_numpy(pts, w))
+        if k > 1:
+            s, c = smooth_centre_line(pts, 3.0, 0.5)
+            _, even = _resample_numpy(pts, 1.0)
+            s_ref, c_ref = _resample_numpy(_smooth_numpy(even, 3), 0.5)
+            assert np.array_equal(s, s_ref) and np.array_equal(c, c_ref)
+    assert n_dup > 100
+    same = np.zeros((4, 2))  # all points equal: one point back
+    assert np.array_equal(resample_polyline(same, 1.0)[1], same[:1])
