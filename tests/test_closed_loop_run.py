@@ -103,3 +103,15 @@ def test_missing_checkpoint_is_a_clear_error(tmp_path, capsys):
     assert rc == 2
     err = capsys.readouterr().err
     assert "checkpoint not found" in err and "--checkpoint" in err and "oracle" in err
+
+
+def test_contourdiff_changes_one_lane_and_settles():
+    """The shipped model driving change_lane_left (seed 9000): before the planner ended a lane change
+    after one lane, the car went on across two more lanes (11 m) and timed out."""
+    from closed_loop.run import EpisodeConfig, run_episode
+
+    torch.manual_seed(0)
+    rec = run_episode(EpisodeConfig("change_lane_left", 9000, "contourdiff", max_steps=80), trace=True)
+    y = np.array([t["pose"][1] for t in rec["trace"]])  # ISO world frame, left +
+    assert rec["outcome"] == "success" and not rec["collision"] and not rec["offroad"]
+    assert 3.0 < y[-1] - y[0] < 5.0  # one 4 m lane
