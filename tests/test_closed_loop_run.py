@@ -110,8 +110,12 @@ def test_contourdiff_changes_one_lane_and_settles():
     after one lane, the car went on across two more lanes (11 m) and timed out."""
     from closed_loop.run import EpisodeConfig, run_episode
 
-    torch.manual_seed(0)
-    rec = run_episode(EpisodeConfig("change_lane_left", 9000, "contourdiff", max_steps=80), trace=True)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # as closed_loop.run and the benchmark (--torch-threads 1)
+    try:
+        rec = run_episode(EpisodeConfig("change_lane_left", 9000, "contourdiff", max_steps=80), trace=True)
+    finally:
+        torch.set_num_threads(threads)
     y = np.array([t["pose"][1] for t in rec["trace"]])  # ISO world frame, left +
     assert rec["outcome"] == "success" and not rec["collision"] and not rec["offroad"]
     assert 3.0 < y[-1] - y[0] < 5.0  # one 4 m lane
