@@ -385,9 +385,8 @@ class CorridorPlanner:
             load_ms = _ms(tl)
         image = self.validate_image(image)
         self.validate_speed(speed)
-        # the command to sample for (a lane change already carried out keeps the lane)
-        elapsed = self._elapsed(elapsed_s)
-        planned = self._lane_change_step(cmd, self._motion(elapsed, ego_motion))[1]
+        # the command to sample and plan for (a lane change already carried out keeps the lane)
+        self._lane_change, planned = self._lane_change_step(cmd, self._motion(self._elapsed(elapsed_s), ego_motion))
         t1 = time.perf_counter()
         if self.corridor_source is not None:
             contours = self.corridor_source(image, planned)
@@ -395,8 +394,7 @@ class CorridorPlanner:
             contours = self.sample_contours(image, planned)
         sample_ms = _ms(t1)
         self._frame += 1
-        plan = self.plan_from_contours(contours, cmd, speed=speed, target_speed=target_speed,
-                                       elapsed_s=elapsed_s, ego_motion=ego_motion, context=context)
+        plan = self._plan_from_contours(contours, cmd, speed, target_speed, elapsed_s, ego_motion, context, planned)
         plan.timings["validate"] = plan.timings.get("validate", 0.0) + (t1 - t0) * 1e3 - load_ms
         plan.timings["model" if self.corridor_source is None else "sample"] = sample_ms
         if load_ms:
@@ -414,6 +412,10 @@ class CorridorPlanner:
         call (None: frame_dt_s); ego_motion: the current pose (dx, dy, dyaw) in the previous call's
         ego frame (None: assume the previous plan was followed); context: "intersection",
         "multi_lane" or None for the manoeuvre labels."""
+        return self._plan_from_contours(contours, command, speed, target_speed, elapsed_s, ego_motion, context)
+
+    def _plan_from_contours(self, contours, command, speed, target_speed, elapsed_s, ego_motion, context,
+                            planned: str | None = None) -> Plan:
         t0 = time.perf_counter()
         cmd = self.validate_command(command)
         v = self.validate_speed(speed)
@@ -428,7 +430,8 @@ class CorridorPlanner:
             except Exception as e:  # a pathological sample must not take the planner down
                 grounds.append(GroundPolygon(False, f"error:{type(e).__name__}"))
         timings["backproject"] = _ms(t1)
-        return self._plan(grounds, list(c), cmd, v, vt, elapsed_s, ego_motion, context, timings, t0)
+        return self._plan(grounds, list(c), cmd, v, vt, elapsed_s, ego_motion, context, timings, t0,
+                          planned=planned)
 
     def plan_from_polygons(self, polygons, command: str | int, *, speed: float,
                            target_speed: float | None = None, elapsed_s: float | None = None,
@@ -474,8 +477,8 @@ class CorridorPlanner:
         return elapsed
 
     def _lane_change_step(self, cmd: str, motion) -> tuple[tuple[str, np.ndarray, bool] | None, str]:
-        """(the lane-change state after this call, the command to plan for). Pure: `_plan` keeps
-        the state. The pose (x, y, yaw) is the ego's in the ego frame of the lane change's first
+        """(the lane-change state after this call, the command to plan for). Pure: the caller keeps
+        the state, once per planning call. The pose (x, y, yaw) is the ego's in the ego frame of the lane change's first
         call, moved by each call's motion (dx, dy, dyaw: the pose in the previous call's frame)."""
         lim = self.cfg.lane_change_done_m
         if lim is None or not cmd.startswith("change_lane"):
@@ -506,7 +509,8 @@ class CorridorPlanner:
                 float(np.interp(elapsed, t, X[:, 2])))
 
     def _plan(self, grounds, contours, cmd, v, vt, elapsed_s, ego_motion, context, timings, t0,
-              repair_width: bool | None = None) -> Plan:
+              repair_width: bool | None = None, planned: str | None = None) -> Plan:
+        """planned: the command plan() already stepped the lane change for (None: step it here)."""
         cfg = self.cfg
         ccfg = cfg.corridor if repair_width is None else replace(cfg.corridor, repair_width=bool(repair_width))
         if cfg.repair_px > 0.0:
@@ -515,7 +519,9 @@ class CorridorPlanner:
         elapsed = self._elapsed(elapsed_s)
         motion = self._motion(elapsed, ego_motion)
         given = cmd
-        self._lane_change, cmd = self._lane_change_step(given, motion)
+        if planned is None:
+            self._lane_change, planned = self._lane_change_step(given, motion)
+        cmd = planned
         v_plan = max(0.0, v)
         target = max(v_plan, cfg.min_target_speed_mps) if vt is None else max(0.0, vt)
         # corridors and manoeuvres

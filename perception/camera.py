@@ -179,7 +179,7 @@ def _camera_rays(px, idx, intr):
     for q in range(n):
         k = intr[idx[q]]
         d[q, 0] = ((px[q, 0] - k[4]) - k[2]) / k[0]
-        d[q, 1] = ((px[q, 1] - 0.0) - k[3]) / k[1]
+        d[q, 1] = (px[q, 1] - k[3]) / k[1]
         d[q, 2] = 1.0
     return d
 

@@ -236,14 +236,7 @@ def _march_centre_line_python(a: np.ndarray, b: np.ndarray, start=(0.0, 0.0, 0.0
                       step_far_m: float = 2.0, far_from_m: float = 15.0, max_length_m: float = 120.0,
                       max_half_width_m: float = 25.0, end_width_m: float = 0.6,
                       kappa_max: float = KAPPA_MAX) -> tuple[np.ndarray | None, float]:
-    """March a centre line through the polygon with edges (a, b) from `start` (x, y, yaw).
-
-    At each step a cross-section perpendicular to the current heading is cast one step ahead; its
-    midpoint is the next point (heading changes limited by kappa_max). The march ends where the
-    cross-section leaves the polygon or gets narrower than end_width_m; the last point is then
-    continued straight to the boundary. Returns (points (K, 2) start first, end heading) or
-    (None, yaw) when the start is outside the polygon.
-    """
+    """The Python march that perception.manoeuvre.march_centre_line compiled (the reference)."""
     p = np.array(start[:2], dtype=np.float64)
     h = float(start[2])
     W = max_half_width_m
