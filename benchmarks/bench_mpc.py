@@ -1,7 +1,7 @@
 """MPC and planner benchmark on recorded (ground-truth label) corridors. Prints ONE JSON object.
 
     .venv/bin/python benchmarks/bench_mpc.py [--data DIR] [--solves 400] [--casadi-solves 200]
-                                             [--plans 200] [--candidates 6] [--model] [--out FILE.json]
+                                             [--plans 200] [--candidates 6] [--no-model] [--out FILE.json]
 
 DIR holds episodes written by `python -m closed_loop.collect` (perception.data format); when it
 does not exist the 12-episode set is collected first (seed 500, ~1 min).
@@ -31,9 +31,12 @@ the reference stays inside (those a planner could have avoided).
 Solve times: wall clock (perf_counter) and CPU time (thread_time) of MPC.solve (geometry,
 linearisation, OSQP matrix updates, solve, rollout, footprint verification), warm-started solves;
 `osqp_solver_*`: the part of each solve inside OSQP itself (updates, warm start, ADMM).
-plan_* timings: CorridorPlanner.plan_from_contours with K candidates (the label contour and K-1
-jittered copies, like a sampler's spread); with --model also CorridorPlanner.plan(image) with the
-shipped ContourDiff checkpoint (skipped when it does not exist).
+plan timings: `plan_p95_ms` / `plan_median_ms` are CorridorPlanner.plan(image, command), the library
+call the target is for: the shipped ContourDiff checkpoint samples 6 corridors from the recorded
+image, then back-projection, selection and MPC (`plan_with_model`, with its stage timings; --no-model
+or a missing checkpoint skips it and leaves them null). `plan_from_contours_p95_ms`: the same planner
+without the model on K candidates (the label contour and K-1 jittered copies, like a sampler's
+spread; `plan_from_contours`).
 """
 from __future__ import annotations
 
@@ -340,7 +343,9 @@ def main(argv=None):
     ap.add_argument("--casadi-solves", type=int, default=200)
     ap.add_argument("--plans", type=int, default=200)
     ap.add_argument("--candidates", type=int, default=6)
-    ap.add_argument("--model", action="store_true", help="also time plan(image) with the shipped checkpoint")
+    ap.add_argument("--no-model", dest="model", action="store_false",
+                    help="skip plan(image) with the shipped checkpoint (plan_p95_ms is then null)")
+    ap.add_argument("--model", dest="model", action="store_true", help=argparse.SUPPRESS)  # the default; kept for old commands
     ap.add_argument("--model-plans", type=int, default=100)
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
@@ -394,14 +399,18 @@ def main(argv=None):
         "recorded_speed_footprint_violations_where_expert_fits": osqp_rec["footprint_violations_where_expert_fits"],
         "casadi_footprint_violations_excluding_overrun": cas.get("footprint_violations_excluding_overrun"),
         "footprint_violation_tol_m": VIOLATION_TOL_M,
-        "plan_p95_ms": plans["plan_p95_ms"], "plan_median_ms": plans["plan_median_ms"],
-        "plan_model_p95_ms": (model_plans or {}).get("plan_p95_ms"),
+        # plan(image, command) with the model: the library call of the target
+        "plan_p95_ms": (model_plans or {}).get("plan_p95_ms"),
+        "plan_median_ms": (model_plans or {}).get("plan_median_ms"),
+        "plan_model_stage_median_ms": ((model_plans or {}).get("plan_stage_median_ms") or {}).get("model"),
+        "plan_from_contours_p95_ms": plans["plan_p95_ms"], "plan_from_contours_median_ms": plans["plan_median_ms"],
         "osqp_closed_speed": osqp_closed, "osqp_recorded_speed": osqp_rec, "casadi_closed_speed": cas,
         "plan_from_contours": plans, "plan_with_model": model_plans,
         "targets": {"osqp_p99_ms": 5.0, "plan_p95_ms": 60.0, "footprint_violations_excluding_overrun": 0},
         "config": {"mpc": cfg.to_dict(), "planner": PlannerConfig().to_dict(), "data": str(data),
                    "episodes": [e["name"] for e in eps], "solves": args.solves,
-                   "casadi_solves": args.casadi_solves, "plans": args.plans},
+                   "casadi_solves": args.casadi_solves, "plans": args.plans, "model": bool(args.model),
+                   "model_plans": args.model_plans},
         "machine": {"cpus": os.cpu_count(), "loadavg_start": load0, "loadavg_end": os.getloadavg(),
                     "speed_probe_ms_start": probe0, "speed_probe_ms_end": probe1,
                     "python": platform.python_version(), "osqp": osqp.__version__,

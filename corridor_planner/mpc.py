@@ -104,6 +104,9 @@ class MPCConfig:
     verify_brake: bool = True  # still outside: brake along the planned path (when that is inside)
     verify_brake_centre_line: bool = True  # ... and along the corridor's centre line when that leaves less
     verify_rate_relax: float = 4.0  # outside within the first hard_stages: rate limits x this there
+    # still outside after the braking fallbacks (OSQP): one more solve, cold, planning to stand
+    # still (target speed 0), taken when its footprint leaves the corridor less (info["stop_solve"])
+    verify_stop_solve: bool = True
     relinearize_on_rollout: bool = True  # linearise around the rollout of the last controls
     trust_a: float = 3.0  # trust region of one SQP step on a (m/s^2); <= 0: none
     trust_delta: float = 0.1  # ... and on delta (rad)
@@ -1466,7 +1469,8 @@ class MPC:
                          solve_ms=(time.perf_counter() - t0) * 1e3, footprint_depth=depth, solver_status=reason)
 
     def _solve(self, cor, x0, vt, u_prev, guess, iterations, hard, t0, trust_region: bool = True,
-               rewarm: bool = True):
+               rewarm: bool = True, stop_solve: bool = False):
+        """stop_solve: this is the verification's solve to stand still (no further one from it)."""
         cfg = self.cfg
         stop = stop_line(cor, float(x0[3]), float(u_prev[0]), cfg)
         guess_kind = "cold" if guess is None else "warm"
@@ -1563,6 +1567,20 @@ class MPC:
                 s_c, _ = cor.project(Xb[-1:, :2])
                 verify_stop = float(s_c[0]) + cfg.length_m / 2
                 st.X, st.Uq, depth = Xb, Ub, db
+        if depth[1:].max() > tol and not stop.overrun and cfg.verify_stop_solve and not stop_solve \
+                and self.backend == "osqp":
+            # still outside: a plan to stand still, cold, soft and without the trust region (as the
+            # rescue solve; the warm start holds the path that leaves)
+            prev = (self._prev, self._prev_braked, self.impl._y)
+            self.impl.reset_warm_start()
+            alt = self._solve(cor, x0, 0.0, u_prev, None, None, 0, t0, trust_region=False, rewarm=rewarm,
+                              stop_solve=True)
+            if alt is not None and alt.footprint_depth[1:].max() < depth[1:].max():
+                alt.status = "overrun" if alt.status == "overrun" else "ok_soft"
+                alt.iterations += st.total_iter
+                alt.info["stop_solve"] = True
+                return alt
+            self._prev, self._prev_braked, self.impl._y = prev
         X, Uq, sc, sv = st.X, st.Uq, st.sc, st.sv
         self._prev = (X.copy(), Uq.copy(), None)
         self._prev_braked = verify_stop is not None
@@ -1579,7 +1597,7 @@ class MPC:
                                "overrun": stop.overrun, "corridor_stop_m": stop.s_nominal, "guess": guess_kind,
                                "verify_iterations": n_verify, "verify_stop_m": verify_stop,
                                "budget_spent": st.budget_spent, "budget_overrun": st.budget_overrun,
-                               "braked_along_path": verify_stop is not None,
+                               "braked_along_path": verify_stop is not None, "stop_solve": stop_solve,
                                "brake_path": brake_path if verify_stop is not None else None, "rates_relaxed": relaxed_rates,
                                "corridor_slack": None if sc is None else np.asarray(sc).copy(),
                                "speed_slack": None if sv is None else np.asarray(sv).copy()})

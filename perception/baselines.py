@@ -134,7 +134,7 @@ class MaskDiffusionNet(nn.Module):
         t = torch.randint(0, self.sched.num_train_timesteps, (x0.shape[0],), generator=generator)
         noise = torch.randn(x0.shape, generator=generator)
         xt = self.sched.add_noise(x0, noise, t)
-        return F.mse_loss(self.denoise(xt, t, feats), self.sched.target(x0, noise))
+        return F.mse_loss(self.denoise(xt, t, feats), self.sched.target(x0, noise, t))
 
     @torch.inference_mode()
     def predict_masks(self, images, k: int = 6, seed: int = 0, steps: int | None = None, **_) -> np.ndarray:

@@ -5,8 +5,10 @@ t uniformly over the whole range 0..T-1 (the official code never trains T-1 yet 
 The cosine schedule is Nichol & Dhariwal's: alpha_bar(t) = f(t+1) / f(0), f(s) = cos^2(((s/T)+0.008)/1.008 * pi/2),
 betas clipped to 0.999. With T = 50 as in the paper.
 
-`prediction_type` is "epsilon" (the paper) or "sample" (x0). Both samplers turn a model output
-into (x0, eps) the same way, so a model of either kind works with either sampler.
+`prediction_type` is "epsilon" (the paper), "sample" (x0) or "v_prediction" (Salimans & Ho's
+v = sqrt(ab) eps - sqrt(1 - ab) x0, as in diffusers: x0 = sqrt(ab) x_t - sqrt(1 - ab) v, so a small
+noise level passes x_t through and the model only corrects it). Both samplers turn a model output
+into (x0, eps) the same way, so a model of any kind works with either sampler.
 """
 from __future__ import annotations
 
@@ -27,6 +29,9 @@ class SchedulerConfig:
         return asdict(self)
 
 
+PREDICTION_TYPES = ("epsilon", "sample", "v_prediction")
+
+
 def cosine_alphas_cumprod(T: int, s: float = 0.008) -> torch.Tensor:
     steps = torch.arange(T + 1, dtype=torch.float64)
     f = torch.cos(((steps / T) + s) / (1 + s) * math.pi / 2) ** 2
@@ -45,7 +50,7 @@ class _Base:
             ab = torch.cumprod(1 - betas, 0)
         else:
             raise ValueError(f"unknown beta_schedule {config.beta_schedule!r}")
-        if config.prediction_type not in ("epsilon", "sample"):
+        if config.prediction_type not in PREDICTION_TYPES:
             raise ValueError(f"unknown prediction_type {config.prediction_type!r}")
         self.config = config
         self.alphas_cumprod = ab  # float64, (T,)
@@ -73,6 +78,9 @@ class _Base:
         if self.config.prediction_type == "epsilon":
             eps = model_output
             x0 = (sample - (1 - ab).sqrt() * eps) / ab.sqrt()
+        elif self.config.prediction_type == "v_prediction":
+            x0 = ab.sqrt() * sample - (1 - ab).sqrt() * model_output
+            eps = (1 - ab).sqrt() * sample + ab.sqrt() * model_output
         else:
             x0 = model_output
             eps = (sample - ab.sqrt() * x0) / (1 - ab).clamp(min=1e-12).sqrt()
@@ -84,9 +92,16 @@ class _Base:
             x0 = x0c
         return x0, eps
 
-    def target(self, x0: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
-        """The training target for the configured prediction type."""
-        return noise if self.config.prediction_type == "epsilon" else x0
+    def target(self, x0: torch.Tensor, noise: torch.Tensor, timesteps=None) -> torch.Tensor:
+        """The training target for the configured prediction type (timesteps: needed for v)."""
+        if self.config.prediction_type == "epsilon":
+            return noise
+        if self.config.prediction_type == "v_prediction":
+            if timesteps is None:
+                raise ValueError("the v_prediction target needs the timesteps")
+            ab = self._ab(timesteps, x0)
+            return ab.sqrt() * noise - (1 - ab).sqrt() * x0
+        return x0
 
 
 @dataclass
@@ -126,11 +141,16 @@ class DDIMScheduler(_Base):
     """Deterministic DDIM (eta = 0) over a few evenly spaced steps; the last step goes to alpha_bar = 1,
     so an oracle denoiser returns x0 exactly."""
 
-    def set_timesteps(self, num_inference_steps: int) -> None:
+    def set_timesteps(self, num_inference_steps: int, final_timestep: int = 0) -> None:
+        """num_inference_steps evenly spaced from T-1 down to final_timestep (the last model call;
+        its x0 is the sample). final_timestep > 0 suits v-prediction, whose output at t = 0 is
+        almost its input."""
         T = self.num_train_timesteps
         if not 1 <= num_inference_steps <= T:
             raise ValueError(f"num_inference_steps must be in 1..{T}, got {num_inference_steps}")
-        ts = torch.linspace(T - 1, 0, num_inference_steps).round().long()
+        if not 0 <= final_timestep <= T - 1:
+            raise ValueError(f"final_timestep must be in 0..{T - 1}, got {final_timestep}")
+        ts = torch.linspace(T - 1, final_timestep, num_inference_steps).round().long()
         self.timesteps = torch.unique_consecutive(ts)
 
     def step(self, model_output: torch.Tensor, timestep: int, sample: torch.Tensor,

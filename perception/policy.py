@@ -40,6 +40,7 @@ DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "checkpoints" / "contourd
 class SamplingConfig:
     sampler: str = "ddim"
     steps: int = 2  # DDIM steps (x0 model: 2 steps match full DDPM within 0.01 IoU, measured)
+    final_timestep: int = 0  # DDIM: the last step's timestep (> 0 for a v-prediction model)
     k: int = 6
     template_t0: int = 10  # templates: start at t = t0 of T (1-based, the paper's 10 of 50)
     guidance_scale: float = 1.0  # obstacle guidance
@@ -159,7 +160,7 @@ class ContourDiffPolicy:
             if sampler == "ddpm":
                 ts = torch.arange(T - 1, -1, -1)
             else:
-                sch.set_timesteps(steps or s.steps)
+                sch.set_timesteps(steps or s.steps, final_timestep=int(s.final_timestep))
                 ts = sch.timesteps
         fields = None
         if obstacle_masks is not None:

@@ -24,12 +24,12 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from perception.checkpoint import (load_tensors, optimizer_from_tensors, optimizer_to_tensors, save_checkpoint,
-                                   save_tensors)
+from perception.checkpoint import (load_checkpoint, load_tensors, optimizer_from_tensors, optimizer_to_tensors,
+                                   save_checkpoint, save_tensors)
 from perception.camera import CameraRig
 from perception.commands import COMMANDS
 from perception.data import CorridorDataset, atomic_write_json, manifest_hash
-from perception.diffusion import DDPMScheduler, SchedulerConfig
+from perception.diffusion import PREDICTION_TYPES, DDPMScheduler, SchedulerConfig
 from perception.manoeuvre import classify_contour
 from perception.model import NULL_COMMAND, ContourDiff, ModelConfig
 
@@ -62,6 +62,12 @@ class TrainConfig:
     # draw training frames so that every command (its training token) is equally likely, whatever its
     # frame count: DAgger-style sets are lopsided (the learned driver stalls on some commands)
     balance_commands: bool = False
+    # start from this checkpoint's weights (a fine-tune: a new run, new optimizer); a "sample" (x0)
+    # checkpoint turned into a v-prediction one gets its output head negated (at the noisiest step
+    # v = -x0, so the network starts where it was)
+    init_from: str | None = None
+    # DDIM's last timestep for validation and the checkpoint's default sampler (SamplingConfig)
+    final_timestep: int = 0
     model: ModelConfig = field(default_factory=ModelConfig)
     # x0 prediction: measured better than the paper's epsilon for few-step DDIM (README)
     scheduler: SchedulerConfig = field(default_factory=lambda: SchedulerConfig(prediction_type="sample"))
@@ -228,7 +234,7 @@ class _Method:
         noise = torch.randn(x0.shape, generator=g)
         xt = self.sched.add_noise(x0, noise, t)
         ctx = model.repeat(model.encode(imgs), spi)
-        return torch.nn.functional.mse_loss(model.denoise(xt, t, ctx, cmd), self.sched.target(x0, noise))
+        return torch.nn.functional.mse_loss(model.denoise(xt, t, ctx, cmd), self.sched.target(x0, noise, t))
 
     def predict_masks(self, model: torch.nn.Module, images: torch.Tensor, commands, k: int, seed: int,
                       rig_dict: dict) -> np.ndarray:
@@ -238,7 +244,9 @@ class _Method:
             from perception.camera import CameraRig
             from perception.metrics import contours_to_masks
             from perception.policy import ContourDiffPolicy
-            pol = ContourDiffPolicy(model, self.cfg.scheduler, CameraRig.from_dict(rig_dict), self.templates)
+            from perception.policy import SamplingConfig
+            pol = ContourDiffPolicy(model, self.cfg.scheduler, CameraRig.from_dict(rig_dict), self.templates,
+                                    SamplingConfig(final_timestep=self.cfg.final_timestep))
             cs = pol.predict(images, command=commands, k=k, seed=seed)
             return np.stack([contours_to_masks(c, H, W) for c in cs])
         from perception.baselines import masks_via_contour
@@ -263,6 +271,25 @@ def validate(method: _Method, model: torch.nn.Module, val: dict, rig_dict: dict)
     model.train()
     return {"val_iou": float(a[:, 0].mean()), "val_obstacle_overlap": float(a[:, 1].mean()),
             "val_offroad_overlap": float(a[:, 2].mean())}
+
+
+def init_weights(model: torch.nn.Module, cfg: TrainConfig) -> None:
+    """Load cfg.init_from's weights into `model` (same architecture; strict), converting the output
+    head from x0 to v prediction where the two checkpoints differ that way."""
+    weights, config, _ = load_checkpoint(cfg.init_from)
+    if config.get("method", "contourdiff") != cfg.method:
+        raise ValueError(f"{cfg.init_from} holds a {config.get('method')!r} model, not {cfg.method}")
+    if config.get("model") != json.loads(json.dumps(cfg.model.to_dict())):
+        raise ValueError(f"{cfg.init_from} has another model configuration than this run")
+    src = config.get("scheduler", {}).get("prediction_type")
+    dst = cfg.scheduler.prediction_type
+    if src != dst:
+        if (src, dst) != ("sample", "v_prediction"):
+            raise ValueError(f"cannot start a {dst} run from a {src} checkpoint")
+        weights = dict(weights)
+        for k in ("head.weight", "head.bias"):
+            weights[k] = -weights[k]
+    model.load_state_dict(weights)
 
 
 def train(data_dir, run_dir: str, cfg: TrainConfig, progress: bool = True, stop_at: int | None = None) -> Path:
@@ -292,6 +319,8 @@ def train(data_dir, run_dir: str, cfg: TrainConfig, progress: bool = True, stop_
     torch.manual_seed(cfg.seed)
     method = _Method(cfg, train_set)
     model = method.model
+    if cfg.init_from and not state_json.exists():
+        init_weights(model, cfg)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     ema = EMA(model, cfg.ema)
     g = torch.Generator().manual_seed(cfg.seed)
@@ -315,6 +344,7 @@ def train(data_dir, run_dir: str, cfg: TrainConfig, progress: bool = True, stop_
 
     config_json = {
         "method": cfg.method, "model": method.model_config(), "scheduler": cfg.scheduler.to_dict(),
+        **({"sampling": {"final_timestep": cfg.final_timestep}} if cfg.final_timestep else {}),
         "train": cfg.to_dict(), "rig": rig_dict, "label": first_ep.get("label"),
         "image_normalisation": {"mean": list(cfg.model.image_mean), "std": list(cfg.model.image_std),
                                 "input": "RGB uint8 / 255"},
@@ -400,8 +430,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--val-interval", type=int, default=TrainConfig.val_interval)
     ap.add_argument("--threads", type=int, default=TrainConfig.threads,
                     help="torch threads (2 on this machine; 1 each for two runs side by side)")
-    ap.add_argument("--prediction-type", choices=("epsilon", "sample"), default="sample",
-                    help="what the denoiser predicts: the noise (the paper) or x0")
+    ap.add_argument("--prediction-type", choices=PREDICTION_TYPES, default="sample",
+                    help="what the denoiser predicts: the noise (the paper), x0 or v")
+    ap.add_argument("--init-from", default=None, help="start from this checkpoint folder's weights (a fine-tune)")
+    ap.add_argument("--final-timestep", type=int, default=0,
+                    help="DDIM's last timestep for validation and the checkpoint's sampler (v-prediction: > 0)")
     ap.add_argument("--lane-change-tokens", choices=("episode", "label"), default=TrainConfig.lane_change_tokens,
                     help="command token of lane-change episodes' frames: the episode's, or the lane change "
                          "only where the label shows it (else follow_lane)")
@@ -411,7 +444,8 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     cfg = TrainConfig(balance_commands=args.balance_commands, method=args.method, iters=args.iters, batch=args.batch, lr=args.lr, seed=args.seed,
                       val_interval=args.val_interval, threads=args.threads,
-                      lane_change_tokens=args.lane_change_tokens,
+                      lane_change_tokens=args.lane_change_tokens, init_from=args.init_from,
+                      final_timestep=args.final_timestep,
                       scheduler=SchedulerConfig(prediction_type=args.prediction_type))
     try:
         ck = train(args.data, args.out, cfg, progress=not args.quiet)

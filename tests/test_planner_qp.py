@@ -224,7 +224,7 @@ def test_too_tight_turn_is_verified_and_braked_inside():
     """A 4 m radius turn is tighter than the bicycle can follow at 8 m/s: the footprint check after
     the solve finds the plan outside; the MPC then brakes along its path and stops inside."""
     cor = build_corridor(corridor_polygon(path_poses("left_turn", 40.0, radius_m=4.0, lead_in_m=8.0), 1.3))
-    unverified = MPC(MPCConfig(verify_iters=0, verify_brake=False)).solve(cor, 8.0, 8.0)
+    unverified = MPC(MPCConfig(verify_iters=0, verify_brake=False, verify_stop_solve=False)).solve(cor, 8.0, 8.0)
     assert unverified.max_violation_m > 0.05
     r = MPC(MPCConfig()).solve(cor, 8.0, 8.0)
     assert r.ok and r.max_violation_m <= 0.01 and r.info["braked_along_path"]

@@ -21,10 +21,11 @@ from corridor_planner import MPCConfig
 ROOT = Path(__file__).resolve().parents[1]
 DATA = Path(__file__).resolve().parent / "data" / "lane_change_corridors"
 # session 8's changes to the rescue path, off: the settings the session-7 tests were recorded with
-SESSION7 = dict(rescue_when_guess_outside=False, soft_after_max_iter=True)
+SESSION7 = dict(rescue_when_guess_outside=False, soft_after_max_iter=True, verify_stop_solve=False)
 RECORDED_WITH = dict(osqp_check_dualgap_warm=True, iter_budget_warm=300, rescue_guess="shifted", rewarm_depth_m=0.0,
                      rewarm_after_brake=False, rescue_iter_budget=0, retry_prim_res_max=0.0,
-                     rescue_when_guess_outside=False, soft_after_max_iter=True)
+                     rescue_when_guess_outside=False, soft_after_max_iter=True,
+                     verify_stop_solve=False)  # session 10's last resort would decide these frames too
 
 
 @pytest.fixture(scope="module")
@@ -76,7 +77,7 @@ def test_the_rescue_linearised_on_the_centre_line_stays_inside():
     eps = B.load_episodes(Path(__file__).resolve().parent / "data" / "rescue_corridors")
     session5 = dict(osqp_check_dualgap_warm=True, iter_budget_warm=300, rewarm_after_brake=False, rescue_iter_budget=0,
                     retry_prim_res_max=0.0, rescue_when_guess_outside=False,
-                    soft_after_max_iter=True)
+                    soft_after_max_iter=True, verify_stop_solve=False)
     bad = B.run_mpc(eps, "osqp", "closed", 400, MPCConfig(**session5, rescue_guess="shifted"))
     assert [(b["frame"], round(b["depth_m"], 2)) for b in bad["violating_frames"]] == [(12, 0.26)]
     good = B.run_mpc(eps, "osqp", "closed", 400, MPCConfig(**session5, rescue_guess="centre_line"))
@@ -153,3 +154,59 @@ def test_a_guess_outside_goes_straight_to_the_rescue():
     assert max(old_its) == old_its[20] == 500 and infos[20]["guess_outside"] and infos[20]["trust_relaxed"]
     assert max(new_its) == 250
     assert old["violating_frames"] == new["violating_frames"] == []
+
+
+def test_stop_solve_keeps_a_tight_right_turn_inside():
+    """A right turn at a junction (seed 1100, episode 11, frames 10-29 of a 12-episode collect made
+    in session 10; no images): at frame 29 the car turns hard (steering -0.54 rad) at 5.4 m/s and
+    every plan of the verification leaves the corridor by 7 cm, braking along the plan and along the
+    centre line included (the reference, ipopt, leaves it by 7.5 cm at the target speed). The
+    solve to stand still (`MPCConfig.verify_stop_solve`) stops inside."""
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    import bench_mpc as B
+    import corridor_planner.mpc as M
+
+    eps = B.load_episodes(Path(__file__).resolve().parent / "data" / "stop_solve_corridors")
+    off = B.run_mpc(eps, "osqp", "closed", 400, MPCConfig(verify_stop_solve=False))
+    assert off["solves"] == 19 and len(off["violating_frames"]) == 1
+    bad = off["violating_frames"][0]
+    assert bad["frame"] == 19 and bad["depth_m"] == pytest.approx(0.077, abs=0.005)
+    infos = []
+    real = M.MPC.solve
+
+    def spy(self, *a, **k):
+        r = real(self, *a, **k)
+        infos.append((r.info.get("stop_solve", False), r.status, r.max_violation_m))
+        return r
+
+    M.MPC.solve = spy
+    try:
+        on = B.run_mpc(eps, "osqp", "closed", 400, MPCConfig())
+    finally:
+        M.MPC.solve = real
+    assert on["violating_frames"] == [] and on["footprint_lateral_max_depth_m"] <= 0.01
+    used = [i for i in infos if i[0]]
+    assert len(used) >= 1 and all(s == "ok_soft" and d <= 0.01 for _, s, d in used)
+
+
+@pytest.mark.parametrize("folder, settings, frames", [
+    ("lane_change_corridors", dict(RECORDED_WITH, budget_safety_iters=0), [("ep_000004", 38)]),
+    ("lane_change_corridors", dict(RECORDED_WITH, verify_brake_centre_line=False),
+     [("ep_000008", 15), ("ep_000008", 16), ("ep_000008", 17)]),
+    ("rescue_corridors", dict(osqp_check_dualgap_warm=True, iter_budget_warm=300, rewarm_after_brake=False,
+                              rescue_iter_budget=0, retry_prim_res_max=0.0, rescue_when_guess_outside=False,
+                              soft_after_max_iter=True, rescue_guess="shifted"), [("ep_000005", 12)]),
+    ("rewarm_corridors", dict(SESSION7, rewarm_depth_m=0.0), [("ep_000006", 31)]),
+])
+def test_the_stop_solve_alone_keeps_each_recorded_frame_inside(folder, settings, frames):
+    """Each earlier mechanism switched off leaves these frames outside; the stop solve alone
+    (MPCConfig.verify_stop_solve) keeps every one of them inside."""
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    import bench_mpc as B
+
+    eps = B.load_episodes(Path(__file__).resolve().parent / "data" / folder)
+    cfg = {k: v for k, v in settings.items() if k != "verify_stop_solve"}
+    off = B.run_mpc(eps, "osqp", "closed", 400, MPCConfig(**cfg, verify_stop_solve=False))
+    assert [(v["episode"], v["frame"]) for v in off["violating_frames"]] == frames
+    on = B.run_mpc(eps, "osqp", "closed", 400, MPCConfig(**cfg, verify_stop_solve=True))
+    assert on["violating_frames"] == [] and on["footprint_lateral_max_depth_m"] <= 0.01

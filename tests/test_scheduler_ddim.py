@@ -7,7 +7,7 @@ from perception.diffusion import DDIMScheduler, SchedulerConfig
 
 
 @pytest.mark.parametrize("steps", [1, 3, 5, 50])
-@pytest.mark.parametrize("prediction_type", ["epsilon", "sample"])
+@pytest.mark.parametrize("prediction_type", ["epsilon", "sample", "v_prediction"])
 def test_oracle_denoiser_returns_x0_exactly(steps, prediction_type):
     s = DDIMScheduler(SchedulerConfig(prediction_type=prediction_type, clip_sample=None))
     s.set_timesteps(steps)
@@ -18,7 +18,8 @@ def test_oracle_denoiser_returns_x0_exactly(steps, prediction_type):
     for t in s.timesteps.tolist():
         ab = s.alphas_cumprod[t].item()
         eps = (x - math.sqrt(ab) * x0) / math.sqrt(1 - ab)
-        x = s.step(eps if prediction_type == "epsilon" else x0, t, x).prev_sample
+        v = math.sqrt(ab) * eps - math.sqrt(1 - ab) * x0
+        x = s.step({"epsilon": eps, "sample": x0, "v_prediction": v}[prediction_type], t, x).prev_sample
     assert torch.allclose(x, x0, atol=1e-10)
 
 
@@ -40,3 +41,37 @@ def test_bad_step_counts():
     for n in (0, 51):
         with pytest.raises(ValueError, match="num_inference_steps"):
             s.set_timesteps(n)
+
+
+@pytest.mark.parametrize("final", [0, 12, 30])
+def test_final_timestep_ends_the_steps_there_and_an_oracle_still_returns_x0(final):
+    s = DDIMScheduler(SchedulerConfig(prediction_type="v_prediction", clip_sample=None))
+    s.set_timesteps(3, final_timestep=final)
+    assert s.timesteps.tolist() == [49, round((49 + final) / 2), final]  # halves to even, as torch
+    g = torch.Generator().manual_seed(1)
+    x0 = torch.randn(2, 50, 2, generator=g, dtype=torch.float64)
+    x = torch.randn(2, 50, 2, generator=g, dtype=torch.float64)
+    for t in s.timesteps.tolist():
+        ab = s.alphas_cumprod[t].item()
+        eps = (x - math.sqrt(ab) * x0) / math.sqrt(1 - ab)
+        x = s.step(math.sqrt(ab) * eps - math.sqrt(1 - ab) * x0, t, x).prev_sample
+    assert torch.allclose(x, x0, atol=1e-10)
+    with pytest.raises(ValueError, match="final_timestep"):
+        s.set_timesteps(2, final_timestep=50)
+
+
+def test_v_target_closed_form_and_its_split():
+    """target() is v = sqrt(ab) eps - sqrt(1 - ab) x0; split() of that target at x_t gives back x0 and eps."""
+    s = DDIMScheduler(SchedulerConfig(prediction_type="v_prediction", clip_sample=None))
+    g = torch.Generator().manual_seed(2)
+    x0 = torch.randn(5, 50, 2, generator=g, dtype=torch.float64)
+    eps = torch.randn(5, 50, 2, generator=g, dtype=torch.float64)
+    t = torch.tensor([0, 7, 24, 40, 49])
+    ab = s.alphas_cumprod[t].view(5, 1, 1)
+    v = s.target(x0, eps, t)
+    assert torch.allclose(v, ab.sqrt() * eps - (1 - ab).sqrt() * x0, atol=1e-12)
+    xt = s.add_noise(x0, eps, t)
+    x0_hat, eps_hat = s.split(v, t.view(5), xt)
+    assert torch.allclose(x0_hat, x0, atol=1e-10) and torch.allclose(eps_hat, eps, atol=1e-10)
+    with pytest.raises(ValueError, match="timesteps"):
+        s.target(x0, eps)

@@ -108,3 +108,42 @@ def test_balanced_frame_weights():
     np.testing.assert_allclose(share[[0, 3, 4]].numpy(), np.full(3, 1 / 3), atol=0.01)
     with pytest.raises(ValueError, match="non-empty"):
         frame_weights(torch.tensor([], dtype=torch.long))
+
+
+def test_fine_tune_from_an_x0_checkpoint_to_v_prediction_starts_where_it_was(tiny_dataset, tmp_path):
+    """--init-from: the x0 model's weights, its head negated for v (at the noisiest step v = -x0):
+    before any step, the v model's x0 at t = T-1 is the x0 model's (up to sqrt(ab) x_t)."""
+    from dataclasses import replace
+
+    from perception.diffusion import DDIMScheduler, SchedulerConfig
+    from perception.model import ContourDiff
+    from perception.train import init_weights
+
+    src = train(str(tiny_dataset), str(tmp_path / "x0"), _cfg(iters=3), progress=False)
+    w, c, _ = load_checkpoint(src)
+    assert c["scheduler"]["prediction_type"] == "sample"
+    cfg_v = replace(_cfg(iters=3), init_from=str(src), final_timestep=12,
+                    scheduler=SchedulerConfig(prediction_type="v_prediction"))
+    m_x0, m_v = ContourDiff(TINY), ContourDiff(TINY)
+    m_x0.load_state_dict(w)
+    init_weights(m_v, cfg_v)
+    assert torch.equal(m_v.head.weight, -m_x0.head.weight) and torch.equal(m_v.encoder.s2[0][0].weight,
+                                                                           m_x0.encoder.s2[0][0].weight)
+    g = torch.Generator().manual_seed(0)
+    img = (torch.rand(2, 64, 128, 3, generator=g) * 255).to(torch.uint8)
+    x = torch.randn(2, 50, 2, generator=g)
+    t = torch.full((2,), 49)
+    with torch.no_grad():
+        out_x0 = m_x0.denoise(x, t, m_x0.encode(img))
+        out_v = m_v.denoise(x, t, m_v.encode(img))
+    sv = DDIMScheduler(SchedulerConfig(prediction_type="v_prediction", clip_sample=None))
+    x0_v, _ = sv.split(out_v, 49, x)
+    ab = sv.alphas_cumprod[49].item()
+    assert ab < 1e-3 and torch.allclose(x0_v, out_x0, atol=3 * ab ** 0.5 * x.abs().max().item() + 1e-6)
+    # the run trains from there and its checkpoint carries the sampler's final timestep
+    ck = train(str(tiny_dataset), str(tmp_path / "v"), cfg_v, progress=False)
+    _, cv, _ = load_checkpoint(ck)
+    assert cv["scheduler"]["prediction_type"] == "v_prediction" and cv["sampling"] == {"final_timestep": 12}
+    assert cv["train"]["init_from"] == str(src)
+    with pytest.raises(ValueError, match="cannot start"):
+        init_weights(ContourDiff(TINY), replace(cfg_v, scheduler=SchedulerConfig(prediction_type="epsilon")))
