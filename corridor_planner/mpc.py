@@ -1577,8 +1577,7 @@ class MPC:
                               stop_solve=True)
             if alt is not None and alt.footprint_depth[1:].max() < depth[1:].max():
                 alt.status = "overrun" if alt.status == "overrun" else "ok_soft"
-                alt.iterations += st.total_iter
-                alt.info["stop_solve"] = True
+                alt.iterations += st.total_iter  # info["stop_solve"] is set by the nested solve
                 return alt
             self._prev, self._prev_braked, self.impl._y = prev
         X, Uq, sc, sv = st.X, st.Uq, st.sc, st.sv

@@ -243,8 +243,7 @@ class _Method:
         if self.cfg.method == "contourdiff":
             from perception.camera import CameraRig
             from perception.metrics import contours_to_masks
-            from perception.policy import ContourDiffPolicy
-            from perception.policy import SamplingConfig
+            from perception.policy import ContourDiffPolicy, SamplingConfig
             pol = ContourDiffPolicy(model, self.cfg.scheduler, CameraRig.from_dict(rig_dict), self.templates,
                                     SamplingConfig(final_timestep=self.cfg.final_timestep))
             cs = pol.predict(images, command=commands, k=k, seed=seed)
@@ -279,7 +278,7 @@ def init_weights(model: torch.nn.Module, cfg: TrainConfig) -> None:
     weights, config, _ = load_checkpoint(cfg.init_from)
     if config.get("method", "contourdiff") != cfg.method:
         raise ValueError(f"{cfg.init_from} holds a {config.get('method')!r} model, not {cfg.method}")
-    if config.get("model") != json.loads(json.dumps(cfg.model.to_dict())):
+    if config.get("model") != json.loads(json.dumps(model.config.to_dict())):
         raise ValueError(f"{cfg.init_from} has another model configuration than this run")
     src = config.get("scheduler", {}).get("prediction_type")
     dst = cfg.scheduler.prediction_type

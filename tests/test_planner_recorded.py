@@ -26,6 +26,10 @@ RECORDED_WITH = dict(osqp_check_dualgap_warm=True, iter_budget_warm=300, rescue_
                      rewarm_after_brake=False, rescue_iter_budget=0, retry_prim_res_max=0.0,
                      rescue_when_guess_outside=False, soft_after_max_iter=True,
                      verify_stop_solve=False)  # session 10's last resort would decide these frames too
+# the OSQP settings of session 5 (the centre-line rescue's recording)
+SESSION5 = dict(osqp_check_dualgap_warm=True, iter_budget_warm=300, rewarm_after_brake=False, rescue_iter_budget=0,
+                retry_prim_res_max=0.0, rescue_when_guess_outside=False, soft_after_max_iter=True,
+                verify_stop_solve=False)
 
 
 @pytest.fixture(scope="module")
@@ -75,12 +79,9 @@ def test_the_rescue_linearised_on_the_centre_line_stays_inside():
     sys.path.insert(0, str(ROOT / "benchmarks"))
     import bench_mpc as B
     eps = B.load_episodes(Path(__file__).resolve().parent / "data" / "rescue_corridors")
-    session5 = dict(osqp_check_dualgap_warm=True, iter_budget_warm=300, rewarm_after_brake=False, rescue_iter_budget=0,
-                    retry_prim_res_max=0.0, rescue_when_guess_outside=False,
-                    soft_after_max_iter=True, verify_stop_solve=False)
-    bad = B.run_mpc(eps, "osqp", "closed", 400, MPCConfig(**session5, rescue_guess="shifted"))
+    bad = B.run_mpc(eps, "osqp", "closed", 400, MPCConfig(**SESSION5, rescue_guess="shifted"))
     assert [(b["frame"], round(b["depth_m"], 2)) for b in bad["violating_frames"]] == [(12, 0.26)]
-    good = B.run_mpc(eps, "osqp", "closed", 400, MPCConfig(**session5, rescue_guess="centre_line"))
+    good = B.run_mpc(eps, "osqp", "closed", 400, MPCConfig(**SESSION5, rescue_guess="centre_line"))
     assert good["solves"] == 13 and good["violating_frames"] == []
 
 
@@ -193,9 +194,7 @@ def test_stop_solve_keeps_a_tight_right_turn_inside():
     ("lane_change_corridors", dict(RECORDED_WITH, budget_safety_iters=0), [("ep_000004", 38)]),
     ("lane_change_corridors", dict(RECORDED_WITH, verify_brake_centre_line=False),
      [("ep_000008", 15), ("ep_000008", 16), ("ep_000008", 17)]),
-    ("rescue_corridors", dict(osqp_check_dualgap_warm=True, iter_budget_warm=300, rewarm_after_brake=False,
-                              rescue_iter_budget=0, retry_prim_res_max=0.0, rescue_when_guess_outside=False,
-                              soft_after_max_iter=True, rescue_guess="shifted"), [("ep_000005", 12)]),
+    ("rescue_corridors", dict(SESSION5, rescue_guess="shifted"), [("ep_000005", 12)]),
     ("rewarm_corridors", dict(SESSION7, rewarm_depth_m=0.0), [("ep_000006", 31)]),
 ])
 def test_the_stop_solve_alone_keeps_each_recorded_frame_inside(folder, settings, frames):

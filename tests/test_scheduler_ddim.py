@@ -6,20 +6,27 @@ import torch
 from perception.diffusion import DDIMScheduler, SchedulerConfig
 
 
+def _sample_with_oracle(s: DDIMScheduler, prediction_type: str, seed: int, batch: int):
+    """(x0, the sample) of DDIM over s.timesteps from noise, with a denoiser that knows x0."""
+    g = torch.Generator().manual_seed(seed)
+    x0 = torch.randn(batch, 50, 2, generator=g, dtype=torch.float64)
+    x = torch.randn(batch, 50, 2, generator=g, dtype=torch.float64)
+    for t in s.timesteps.tolist():
+        ab = s.alphas_cumprod[t].item()
+        eps = (x - math.sqrt(ab) * x0) / math.sqrt(1 - ab)
+        v = math.sqrt(ab) * eps - math.sqrt(1 - ab) * x0
+        x = s.step({"epsilon": eps, "sample": x0, "v_prediction": v}[prediction_type], t, x).prev_sample
+    return x0, x
+
+
+
 @pytest.mark.parametrize("steps", [1, 3, 5, 50])
 @pytest.mark.parametrize("prediction_type", ["epsilon", "sample", "v_prediction"])
 def test_oracle_denoiser_returns_x0_exactly(steps, prediction_type):
     s = DDIMScheduler(SchedulerConfig(prediction_type=prediction_type, clip_sample=None))
     s.set_timesteps(steps)
     assert s.timesteps[0] == 49 and len(s.timesteps) == steps and (steps == 1 or s.timesteps[-1] == 0)
-    g = torch.Generator().manual_seed(0)
-    x0 = torch.randn(4, 50, 2, generator=g, dtype=torch.float64)
-    x = torch.randn(4, 50, 2, generator=g, dtype=torch.float64)
-    for t in s.timesteps.tolist():
-        ab = s.alphas_cumprod[t].item()
-        eps = (x - math.sqrt(ab) * x0) / math.sqrt(1 - ab)
-        v = math.sqrt(ab) * eps - math.sqrt(1 - ab) * x0
-        x = s.step({"epsilon": eps, "sample": x0, "v_prediction": v}[prediction_type], t, x).prev_sample
+    x0, x = _sample_with_oracle(s, prediction_type, seed=0, batch=4)
     assert torch.allclose(x, x0, atol=1e-10)
 
 
@@ -48,13 +55,7 @@ def test_final_timestep_ends_the_steps_there_and_an_oracle_still_returns_x0(fina
     s = DDIMScheduler(SchedulerConfig(prediction_type="v_prediction", clip_sample=None))
     s.set_timesteps(3, final_timestep=final)
     assert s.timesteps.tolist() == [49, round((49 + final) / 2), final]  # halves to even, as torch
-    g = torch.Generator().manual_seed(1)
-    x0 = torch.randn(2, 50, 2, generator=g, dtype=torch.float64)
-    x = torch.randn(2, 50, 2, generator=g, dtype=torch.float64)
-    for t in s.timesteps.tolist():
-        ab = s.alphas_cumprod[t].item()
-        eps = (x - math.sqrt(ab) * x0) / math.sqrt(1 - ab)
-        x = s.step(math.sqrt(ab) * eps - math.sqrt(1 - ab) * x0, t, x).prev_sample
+    x0, x = _sample_with_oracle(s, "v_prediction", seed=1, batch=2)
     assert torch.allclose(x, x0, atol=1e-10)
     with pytest.raises(ValueError, match="final_timestep"):
         s.set_timesteps(2, final_timestep=50)
