@@ -11,8 +11,9 @@ branch's). One label uses `LabelConfig()`, the paper's label without the cut; th
 - `invalid_by_cut`: frames that the cut made invalid;
 - the episodes with a change, and the changed frames per command.
 
-With the window the dataset was made with (its `dagger_config.json` / `collect_config.json`), the
-second label is the stored one, and the benchmark checks that: `stored_mismatches` must be 0.
+The stored labels are checked too: with the window the dataset was made with (its
+`dagger_config.json` / `collect_config.json`; 0 for the paper's label), the relabelling must give the
+stored label of every frame, so `stored_mismatches` must be 0.
 """
 from __future__ import annotations
 
@@ -34,19 +35,25 @@ def _differ(a, b) -> bool:
     return bool(a.valid and np.abs(a.contour - b.contour).max() > 1e-6)
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--data", required=True)
-    ap.add_argument("--conflict-window", type=float, default=1.5, help="seconds (default 1.5)")
-    args = ap.parse_args()
-    if args.conflict_window <= 0:
-        raise SystemExit("--conflict-window must be > 0 (0 is the paper's label itself)")
-    files = sorted(Path(args.data).glob("ep_*.npz"))
+def count_changes(data: str | Path, window_s: float = 1.5) -> dict:
+    """The figures printed by this benchmark for the dataset folder `data` (see the module docstring).
+    `stored_mismatches` compares the stored labels with the relabelling of the window the dataset
+    was made with (0: the paper's label); None when that window is neither 0 nor window_s."""
+    if window_s <= 0:
+        raise ValueError("the conflict window must be > 0 s (0 is the paper's label itself)")
+    files = sorted(Path(data).glob("ep_*.npz"))
     if not files:
-        raise SystemExit(f"{args.data}: no ep_*.npz episode files")
-    plain, cut = LabelConfig(), LabelConfig(conflict_window_s=args.conflict_window)
-    frames = changed = invalid_by_cut = stored_mismatches = 0
-    episodes_changed = 0
+        raise ValueError(f"{data}: no ep_*.npz episode files")
+    made_with = None
+    for name in ("dagger_config.json", "collect_config.json"):
+        cfg_file = Path(data) / name
+        if cfg_file.exists():
+            cfg = json.loads(cfg_file.read_text())
+            made_with = cfg.get("collect", cfg).get("label", {}).get("conflict_window_s")  # dagger nests collect's
+            break
+    plain, cut = LabelConfig(), LabelConfig(conflict_window_s=window_s)
+    reference = {0.0: "plain", float(window_s): "cut"}.get(None if made_with is None else float(made_with))
+    frames = changed = invalid_by_cut = stored_mismatches = episodes_changed = 0
     by_cmd: Counter = Counter()
     for f in files:
         with np.load(f) as z:
@@ -63,29 +70,35 @@ def main() -> None:
                 a = make_label(*args_, plain, others)
                 b = make_label(*args_, cut, others)
                 frames += 1
+                ref = a if reference == "plain" else b
                 stored_valid = bool(z["valid"][j])
-                stored_mismatches += b.valid != stored_valid or bool(
-                    b.valid and np.abs(b.contour - z["contour"][j]).max() > 1e-6)
+                stored_mismatches += ref.valid != stored_valid or bool(
+                    ref.valid and np.abs(ref.contour - z["contour"][j]).max() > 1e-6)
                 if _differ(a, b):
                     n_changed += 1
                     invalid_by_cut += int(a.valid and not b.valid)
             by_cmd[meta.get("command", "?")] += n_changed
             changed += n_changed
             episodes_changed += n_changed > 0
-    made_with = None
-    for name in ("dagger_config.json", "collect_config.json"):
-        cfg_file = Path(args.data) / name
-        if cfg_file.exists():
-            cfg = json.loads(cfg_file.read_text())
-            made_with = cfg.get("collect", cfg).get("label", {}).get("conflict_window_s")  # dagger nests collect's
-            break
-    print(json.dumps({
-        "benchmark": "conflict_cut", "data": str(args.data), "conflict_window_s": args.conflict_window,
+    return {
+        "benchmark": "conflict_cut", "data": str(data), "conflict_window_s": window_s,
         "dataset_conflict_window_s": made_with, "episodes": len(files), "frames": frames,
         "changed": changed, "changed_share": changed / max(1, frames), "invalid_by_cut": invalid_by_cut,
         "episodes_changed": episodes_changed, "changed_by_command": dict(by_cmd),
-        "stored_mismatches": stored_mismatches if made_with == args.conflict_window else None,
-    }, indent=1))
+        "stored_mismatches": stored_mismatches if reference is not None else None,
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--data", required=True)
+    ap.add_argument("--conflict-window", type=float, default=1.5, help="seconds (default 1.5)")
+    args = ap.parse_args()
+    try:
+        out = count_changes(args.data, args.conflict_window)
+    except ValueError as e:
+        raise SystemExit(str(e))
+    print(json.dumps(out, indent=1))
 
 
 if __name__ == "__main__":

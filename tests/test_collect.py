@@ -102,3 +102,23 @@ def test_stored_other_vehicles_reproduce_the_labels(small_dataset):
             assert lab.valid == bool(z["valid"][j])
             if lab.valid:
                 assert np.abs(lab.contour - z["contour"][j]).max() == 0.0
+
+
+def test_conflict_cut_benchmark_reproduces_the_stored_labels(small_dataset):
+    """benchmarks/bench_conflict_cut.py relabels every stored frame: with the paper's label (the
+    window this dataset was made with) it gives the stored label of every frame, and the cut can
+    only change or invalidate some of them."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    from bench_conflict_cut import count_changes
+
+    out, cfg, m = small_dataset
+    r = count_changes(out, 1.5)
+    assert r["dataset_conflict_window_s"] == 0.0 and r["stored_mismatches"] == 0
+    assert r["frames"] == m["frames"] and r["episodes"] == m["episodes"]
+    assert 0 <= r["invalid_by_cut"] <= r["changed"] <= r["frames"]
+    assert sum(r["changed_by_command"].values()) == r["changed"]
+    with pytest.raises(ValueError, match="must be > 0"):
+        count_changes(out, 0.0)
