@@ -63,6 +63,25 @@ def read_meta(path: str | os.PathLike) -> dict:
         return json.loads(str(z["meta"]))
 
 
+def relabel_frame(z, j: int, rig, dt: float, label_cfg):
+    """Frame j of an opened episode file `z` labelled again from what the file stores (its future ego
+    poses, obstacle footprints and mask and, when stored, the other vehicles' futures for the
+    conflict cut) with `label_cfg` (perception.labels.LabelConfig) -> perception.labels.Label.
+    rig: the episode's CameraRig; dt: its meta["dt"] (s). With the episode's own meta["label"]
+    config it gives the stored label."""
+    from perception.geometry import relative_poses
+    from perception.labels import make_label
+
+    others = None
+    if "other_future_pose" in z.files:
+        S = z["other_size"][j]
+        ok = np.isfinite(S[:, 0])
+        others = (z["other_future_pose"][j][:, ok].astype(float), S[ok].astype(float))
+    n = int(z["obstacle_count"][j])
+    fut = relative_poses(z["future_pose"][j], z["ego_pose"][j])
+    return make_label(rig, fut, z["obstacle_footprint"][j, :n], z["obstacle_mask"][j], dt, label_cfg, others)
+
+
 def manifest_hash(data_dir: str | os.PathLike) -> str:
     """SHA-256 of the dataset's manifest.json (checkpoints record it)."""
     return hashlib.sha256((Path(data_dir) / MANIFEST).read_bytes()).hexdigest()

@@ -79,8 +79,9 @@ def test_stored_other_vehicles_reproduce_the_labels(small_dataset):
     import json as _json
 
     from perception.camera import CameraRig
-    from perception.geometry import box_corners, relative_poses
-    from perception.labels import LabelConfig, make_label
+    from perception.data import relabel_frame
+    from perception.geometry import box_corners
+    from perception.labels import LabelConfig
 
     out, cfg, m = small_dataset
     f = sorted(out.glob("ep_*.npz"))[0]
@@ -96,9 +97,7 @@ def test_stored_other_vehicles_reproduce_the_labels(small_dataset):
             fp = np.stack([box_corners(P[j, 0, i][None].astype(float), *S[j, i])[0] for i in np.nonzero(ok)[0]]) \
                 if ok.any() else np.zeros((0, 4, 2))
             assert len(fp) == n and np.allclose(fp, z["obstacle_footprint"][j, :n], atol=1e-4)
-            fut = relative_poses(z["future_pose"][j], z["ego_pose"][j])
-            lab = make_label(rig, fut, z["obstacle_footprint"][j, :n], z["obstacle_mask"][j], meta["dt"],
-                             LabelConfig(), (P[j][:, ok].astype(float), S[j][ok].astype(float)))
+            lab = relabel_frame(z, j, rig, meta["dt"], LabelConfig())
             assert lab.valid == bool(z["valid"][j])
             if lab.valid:
                 assert np.abs(lab.contour - z["contour"][j]).max() == 0.0
