@@ -361,10 +361,17 @@ class ContourDiffPlanner(_MPCPlanner):
         self.rig = policy.rig if policy.rig is not None else default_rig()
         self.last_contours = None
 
-    def _source(self, image: np.ndarray, command: str) -> np.ndarray:
+    def _source(self, image: np.ndarray, command: str):
+        """The K contours (K, 50, 2) of this frame and, when the checkpoint has an obstacle head and
+        the planner's obstacle stop line is on, the image's predicted obstacle mask (H, W) bool."""
         seed = (self.seed * 100003 + self.step_index) & 0x7FFFFFFF
+        want = self.planner_config.obstacle_stop.enabled and self.policy.has_obstacle_head
         c = self.policy.predict(image, command, k=self.k, sampler=self.sampler, steps=self.steps,
-                                templates=self.templates, seed=seed)
+                                templates=self.templates, seed=seed, return_obstacles=want)
+        if want:
+            c, prob = c
+            self.last_contours = c[0]
+            return c[0], prob[0] > self.policy.obstacle_head.config.threshold
         self.last_contours = c[0]
         return c[0]
 

@@ -10,9 +10,17 @@ Candidate sources:
   loaded lazily on the first call and once per planner object (a clear FileNotFoundError when it
   is missing). K = PlannerConfig.k samples: `k - template_samples` with the command's token,
   `template_samples` unconditioned from the command's noise template (ContourDiffPolicy.predict).
-  `corridor_source(image, command) -> (K, 50, 2)` given at construction replaces the model;
+  `corridor_source(image, command) -> (K, 50, 2)` given at construction replaces the model (or
+  -> (contours, obstacle_mask (H, W) bool) to give the obstacle stop line a mask too);
 - `plan_from_contours(contours, command, speed=...)`: contours from anywhere (labels, tests);
 - `plan_from_polygons(polygons, command, speed=...)`: ground polygons (ego frame) directly.
+
+Obstacle stop line (`corridor_planner.obstacle_stop`): when the checkpoint has an obstacle head
+(perception.obstacles), `plan()` also gets the image's predicted obstacle mask from the same image
+features, and every candidate corridor ends before the first footprint along its centre line that
+the mask covers (`PlannerConfig.obstacle_stop`; `plan_from_contours(..., obstacle_mask=)` takes a
+mask from anywhere). `Candidate.features["obstacle_stop_m"]` and `Plan.info["obstacle_stop_m"]`
+(the chosen one's) say where; timings["obstacles"] what it cost.
 
 A planner object keeps what must last across frames: the loaded model, the mode selector's
 hysteresis and kept corridor, the MPC's warm start, the last applied control and the progress of a
@@ -37,8 +45,9 @@ from corridor_planner.backproject import (BackprojectConfig, GroundPolygon, back
                                           polygon_exterior, project_polygon_to_contour)
 from corridor_planner.corridor import Corridor, CorridorConfig, build_corridor
 from corridor_planner.modes import (CandidateView, Manoeuvre, ManoeuvreConfig, ModeSelector,
-                                    SelectorConfig, classify_manoeuvre)
+                                    SelectorConfig, capped, classify_manoeuvre)
 from corridor_planner.mpc import MPC, MPCConfig, MPCResult, footprint_violation, to_highway_env_action
+from corridor_planner.obstacle_stop import ObstacleStopConfig, obstacle_stop_lengths
 from perception.camera import CameraRig, default_rig
 from perception.commands import COMMANDS, command_id
 from perception.contour import N_POINTS
@@ -55,6 +64,7 @@ class PlannerConfig:
     manoeuvre: ManoeuvreConfig = field(default_factory=ManoeuvreConfig)
     selector: SelectorConfig = field(default_factory=SelectorConfig)
     mpc: MPCConfig = field(default_factory=MPCConfig)
+    obstacle_stop: ObstacleStopConfig = field(default_factory=ObstacleStopConfig)
     backend: str = "osqp"  # "osqp" (default) or "casadi" (reference)
     # contexts in which a braking fallback is held: its shift stays the next solve's linearisation
     # point (MPC.solve(rewarm_after_brake=False)), so the car keeps braking until a plan of the
@@ -254,6 +264,7 @@ class CorridorPlanner:
         self.checkpoint = checkpoint
         self.policy = policy
         self.model_loads = 0
+        self.last_obstacle_mask: np.ndarray | None = None
         self._frame = 0
         if config.k < 1 or not 0 <= config.template_samples <= config.k:
             raise ValueError(f"need k >= 1 and 0 <= template_samples <= k, got k={config.k}, "
@@ -294,9 +305,13 @@ class CorridorPlanner:
         return self.policy
 
     def sample_contours(self, image: np.ndarray, command: str) -> np.ndarray:
-        """K candidate contours (K, 50, 2) for one image from the model (see the module docstring)."""
+        """K candidate contours (K, 50, 2) for one image from the model (see the module docstring);
+        the image's predicted obstacle mask (H, W) bool, when the model has an obstacle head and the
+        obstacle stop line is on, is kept as `last_obstacle_mask` (else None)."""
         cfg = self.cfg
         pol = self.load_model()
+        want_obs = cfg.obstacle_stop.enabled and getattr(pol, "has_obstacle_head", False)
+        self.last_obstacle_mask = None
         seed = cfg.seed + self._frame
         n_tpl = cfg.template_samples
         out = []
@@ -308,8 +323,14 @@ class CorridorPlanner:
             torch.set_num_threads(int(cfg.torch_threads))
         try:
             if cfg.k - n_tpl > 0:
-                out.append(pol.predict(image, command, k=cfg.k - n_tpl, sampler=cfg.sampler, steps=cfg.steps,
-                                       seed=seed)[0])
+                r = pol.predict(image, command, k=cfg.k - n_tpl, sampler=cfg.sampler, steps=cfg.steps,
+                                seed=seed, return_obstacles=want_obs)
+                if want_obs:
+                    r, prob = r
+                    self.last_obstacle_mask = prob[0] > pol.obstacle_head.config.threshold
+                out.append(r[0])
+            if want_obs and self.last_obstacle_mask is None:
+                self.last_obstacle_mask = pol.predict_obstacles(image)[0] > pol.obstacle_head.config.threshold
             if n_tpl > 0:
                 out.append(pol.predict(image, None, k=n_tpl, sampler=cfg.sampler, steps=cfg.steps, seed=seed + 7919,
                                        templates=[command])[0])
@@ -388,13 +409,18 @@ class CorridorPlanner:
         # the command to sample and plan for (a lane change already carried out keeps the lane)
         self._lane_change, planned = self._lane_change_step(cmd, self._motion(self._elapsed(elapsed_s), ego_motion))
         t1 = time.perf_counter()
+        obstacle_mask = None
         if self.corridor_source is not None:
             contours = self.corridor_source(image, planned)
+            if isinstance(contours, tuple):
+                contours, obstacle_mask = contours
         else:
             contours = self.sample_contours(image, planned)
+            obstacle_mask = self.last_obstacle_mask
         sample_ms = _ms(t1)
         self._frame += 1
-        plan = self._plan_from_contours(contours, cmd, speed, target_speed, elapsed_s, ego_motion, context, planned)
+        plan = self._plan_from_contours(contours, cmd, speed, target_speed, elapsed_s, ego_motion, context, planned,
+                                        obstacle_mask)
         plan.timings["validate"] = plan.timings.get("validate", 0.0) + (t1 - t0) * 1e3 - load_ms
         plan.timings["model" if self.corridor_source is None else "sample"] = sample_ms
         if load_ms:
@@ -405,17 +431,19 @@ class CorridorPlanner:
     def plan_from_contours(self, contours, command: str | int, *, speed: float,
                            target_speed: float | None = None, elapsed_s: float | None = None,
                            ego_motion: tuple[float, float, float] | None = None,
-                           context: str | None = None) -> Plan:
+                           context: str | None = None, obstacle_mask: np.ndarray | None = None) -> Plan:
         """contours (K, 50, 2) (or (50, 2)) normalized, stitched rig image; command: name or id;
         speed: current speed (m/s; negative is planned as 0); target_speed: wanted speed (None:
         hold the current speed, at least `min_target_speed_mps`); elapsed_s: time since the previous
         call (None: frame_dt_s); ego_motion: the current pose (dx, dy, dyaw) in the previous call's
         ego frame (None: assume the previous plan was followed); context: "intersection",
-        "multi_lane" or None for the manoeuvre labels."""
-        return self._plan_from_contours(contours, command, speed, target_speed, elapsed_s, ego_motion, context)
+        "multi_lane" or None for the manoeuvre labels; obstacle_mask: (H, W) bool obstacle pixels of
+        the rig image (None: no obstacle stop line; see the module docstring)."""
+        return self._plan_from_contours(contours, command, speed, target_speed, elapsed_s, ego_motion, context,
+                                        None, obstacle_mask)
 
     def _plan_from_contours(self, contours, command, speed, target_speed, elapsed_s, ego_motion, context,
-                            planned: str | None = None) -> Plan:
+                            planned: str | None = None, obstacle_mask: np.ndarray | None = None) -> Plan:
         t0 = time.perf_counter()
         cmd = self.validate_command(command)
         v = self.validate_speed(speed)
@@ -430,8 +458,14 @@ class CorridorPlanner:
             except Exception as e:  # a pathological sample must not take the planner down
                 grounds.append(GroundPolygon(False, f"error:{type(e).__name__}"))
         timings["backproject"] = _ms(t1)
+        if obstacle_mask is not None:
+            om = np.asarray(obstacle_mask)
+            if om.shape != (self.rig.height, self.rig.width):
+                raise ValueError(f"obstacle_mask must be the rig's (H, W) = {(self.rig.height, self.rig.width)}, "
+                                 f"got {om.shape}")
+            obstacle_mask = om.astype(bool)
         return self._plan(grounds, list(c), cmd, v, vt, elapsed_s, ego_motion, context, timings, t0,
-                          planned=planned)
+                          planned=planned, obstacle_mask=obstacle_mask)
 
     def plan_from_polygons(self, polygons, command: str | int, *, speed: float,
                            target_speed: float | None = None, elapsed_s: float | None = None,
@@ -509,8 +543,10 @@ class CorridorPlanner:
                 float(np.interp(elapsed, t, X[:, 2])))
 
     def _plan(self, grounds, contours, cmd, v, vt, elapsed_s, ego_motion, context, timings, t0,
-              repair_width: bool | None = None, planned: str | None = None) -> Plan:
-        """planned: the command plan() already stepped the lane change for (None: step it here)."""
+              repair_width: bool | None = None, planned: str | None = None,
+              obstacle_mask: np.ndarray | None = None) -> Plan:
+        """planned: the command plan() already stepped the lane change for (None: step it here);
+        obstacle_mask: (H, W) bool (validated) for the obstacle stop line, or None."""
         cfg = self.cfg
         ccfg = cfg.corridor if repair_width is None else replace(cfg.corridor, repair_width=bool(repair_width))
         if cfg.repair_px > 0.0:
@@ -559,10 +595,21 @@ class CorridorPlanner:
                 continue
             view.manoeuvre = m
             cand.manoeuvre, cand.compatible = m.command, m.compatible
-            cand.features = {"heading_change_deg": m.heading_change_deg, "lateral_offset_m": m.lateral_offset_m,
+            cand.features = {**cand.features, "heading_change_deg": m.heading_change_deg, "lateral_offset_m": m.lateral_offset_m,
                              "length_m": float(cor.length), "usable_length_m": float(cor.usable_length),
                              "min_width_m": cor.min_width(cor.usable_length)}
         timings["classify"] = _ms(t1)
+        # the obstacle stop line, after the manoeuvre (which is the corridor's whole shape)
+        if obstacle_mask is not None and cfg.obstacle_stop.enabled:
+            t1 = time.perf_counter()
+            stops = obstacle_stop_lengths([v.corridor if v.ok else None for v in views], obstacle_mask, self.rig,
+                                          cfg.obstacle_stop, context)
+            for cand, view, stop in zip(cands, views, stops):
+                if stop is not None:
+                    cand.features["obstacle_stop_m"] = stop
+                    if stop < view.corridor.usable_length:
+                        view.corridor = cand.corridor = capped(view.corridor, stop)
+            timings["obstacles"] = _ms(t1)
         t1 = time.perf_counter()
         sel = self.selector.select(views, cmd, motion, context)
         for i, cand in enumerate(cands):
@@ -606,6 +653,7 @@ class CorridorPlanner:
                           "sqp_iterations": res.sqp_iterations, "solve_ms": res.solve_ms,
                           "max_slack_m": res.max_slack_m, "kept_frames": sel.kept_frames,
                           "stop_cap_m": sel.stop_cap_m, "own_length_m": sel.own_length_m,
+                          "obstacle_stop_m": cands[sel.index].features.get("obstacle_stop_m") if sel.index >= 0 else None,
                           "target_speed": target, "backend": res.backend, "command_planned": cmd,
                           "lane_change_lateral_m": None if self._lane_change is None else
                           float(self._lane_change[1][1]), **res.info})

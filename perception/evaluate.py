@@ -14,7 +14,11 @@ baselines default to the shipped baseline checkpoints when they exist.
   (iou, dd_mean, dd_std, dd_extent).
   base: unconditioned, from noise; obstacle_guidance: + guidance by the frame's obstacle mask;
   class_conditioned: the frame's command; noise_templates: unconditioned, from the templates of
-  the frame's command family (2 samples per template); obstacle_guidance_class_conditioned: both.
+  the frame's command family (2 samples per template); obstacle_guidance_class_conditioned: both;
+  with a checkpoint that has an obstacle head (perception.obstacles) also
+  obstacle_guidance_predicted: guidance by the head's mask of the image (what a deployed model has).
+- obstacle_head (such a checkpoint only): iou, precision and recall of the head's mask against
+  the frames' obstacle masks (pixels pooled over all frames).
 - command_accuracy: with the command-conditioned sampler, the share of samples whose manoeuvre
   (perception.manoeuvre) is the command, over frames whose label shows that manoeuvre (the
   command is only visible once it is within the label's horizon); command_accuracy_all_frames
@@ -101,6 +105,10 @@ def markdown(res: dict) -> str:
             x = r["scenarios"].get(s, {})
             cells += [f(x.get("iou")), f(x.get("dd_mean")), f(x.get("dd_std")), f(x.get("dd_extent"))]
         lines.append(f"| {v} | " + " | ".join(cells) + " |")
+    if "obstacle_head" in res:
+        o = res["obstacle_head"]
+        lines += ["", f"Obstacle head (its mask against the frames' obstacle masks, threshold {o['threshold']}): "
+                      f"IoU {f(o['iou'])}, precision {f(o['precision'])}, recall {f(o['recall'])}"]
     ca = res["command_accuracy_per_command"]
     lines += ["", f"## Command accuracy (class-conditioned sampler): {f(res['command_accuracy'])} "
                   f"(all frames: {f(res['command_accuracy_all_frames'])})", "",
@@ -121,6 +129,8 @@ def evaluate(data_dir: str, out_json: str, checkpoint: str | None = None, segmen
     torch.set_num_threads(threads)  # 1 when the machine is shared (OpenMP threads spin when oversubscribed)
     policy = ContourDiffPolicy.from_checkpoint(checkpoint)
     rig = policy.rig
+    variants_run = VARIANTS + (("obstacle_guidance_predicted",) if policy.has_obstacle_head else ())
+    oh_counts = np.zeros(3)  # tp, fp, fn of the obstacle head
     baselines = {}
     for name, path in (("segmentation", segmentation), ("mask_diffusion", mask_diffusion)):
         p = Path(path) if path else SHIPPED / name
@@ -133,7 +143,7 @@ def evaluate(data_dir: str, out_json: str, checkpoint: str | None = None, segmen
         raise ValueError(f"{data_dir} has no valid frames")
     frames = pick_frames(ds, max_frames)
     H, W = rig.height, rig.width
-    rows = {v: [] for v in VARIANTS}
+    rows = {v: [] for v in variants_run}
     mrows = {m: [] for m in baselines}
     acc = defaultdict(lambda: [0, 0, 0, 0])  # hits (label shows), n, hits_all, n_all
     grid_tiles = []
@@ -153,6 +163,11 @@ def evaluate(data_dir: str, out_json: str, checkpoint: str | None = None, segmen
             "noise_templates": policy.predict(img, None, k=k, seed=s, templates=fam_cmds),
             "obstacle_guidance_class_conditioned": policy.predict(img, cmd, k=k, seed=s, obstacle_masks=om),
         }
+        if policy.has_obstacle_head:
+            pm = policy.predict_obstacles(img)[0] > policy.obstacle_head.config.threshold
+            outs["obstacle_guidance_predicted"] = policy.predict(img, None, k=k, seed=s, obstacle_masks=pm[None])
+            t = d["obstacle_mask"]
+            oh_counts += [(pm & t).sum(), (pm & ~t).sum(), (~pm & t).sum()]
         for v, cs in outs.items():
             r = image_metrics(contours_to_masks(cs[0], H, W), d["mask"], d["obstacle_mask"], d["road_mask"])
             r["scenario"] = sc
@@ -197,6 +212,13 @@ def evaluate(data_dir: str, out_json: str, checkpoint: str | None = None, segmen
         "command_accuracy_per_command": per_cmd,
         "seconds": time.time() - t0,
     }
+    if policy.has_obstacle_head:
+        tp, fp, fn = oh_counts
+        nan = float("nan")
+        res["obstacle_head"] = {"iou": tp / (tp + fp + fn) if tp + fp + fn else nan,
+                                "precision": tp / (tp + fp) if tp + fp else nan,
+                                "recall": tp / (tp + fn) if tp + fn else nan,
+                                "threshold": policy.obstacle_head.config.threshold}
     out = Path(out_json)
     atomic_write_json(out, json.loads(json.dumps(res, default=float).replace("NaN", "null")))
     atomic_write_bytes(out.with_suffix(".md"), lambda f: f.write(markdown(res).encode()))

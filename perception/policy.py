@@ -11,6 +11,10 @@ Sampling variants (paper §III-C, §IV):
 - obstacle guidance: `obstacle_masks` (B, H, W) bool; after each step the points that lie inside an
   obstacle are pushed out along the gradient of the obstacle's distance field, scaled by the
   schedule (sqrt(1 - alpha_bar) of the step reached, plus a full push at the end);
+- predicted obstacles: a checkpoint with an obstacle head (perception.obstacles) predicts a vehicle
+  probability per pixel from the same image features; `obstacle_masks="predicted"` guides with
+  its mask (probability > the head's threshold), `return_obstacles=True` also returns the
+  probabilities (B, H, W), `predict_obstacles(images)` only them;
 - noise templates: `templates=True` starts each sample from its command's template contour (the
   mean of training label contours), `templates=[commands...]` sample j from the template of
   commands[j % len]; forward-noised to t0 with fresh noise per sample, then denoised from t0.
@@ -65,8 +69,9 @@ def obstacle_fields(mask: np.ndarray) -> np.ndarray:
 class ContourDiffPolicy:
     def __init__(self, model: ContourDiff, scheduler_config: SchedulerConfig, rig: CameraRig | None = None,
                  templates: torch.Tensor | None = None, sampling: SamplingConfig = SamplingConfig(),
-                 meta: dict | None = None):
+                 meta: dict | None = None, obstacle_head=None):
         self.model = model.eval()
+        self.obstacle_head = None if obstacle_head is None else obstacle_head.eval()
         self._net = fuse_batchnorm(self.model)  # what predict() runs: BNs folded into the convs
         self.scheduler_config = scheduler_config
         self.ddpm = DDPMScheduler(scheduler_config)
@@ -88,7 +93,26 @@ class ContourDiffPolicy:
         model.load_state_dict(weights)
         rig = CameraRig.from_dict(config["rig"]) if "rig" in config else None
         samp = sampling or SamplingConfig(**config.get("sampling", {}))
-        return cls(model, SchedulerConfig(**config["scheduler"]), rig, extra.get("templates"), samp, config)
+        from perception.obstacles import head_from_tensors
+
+        head = head_from_tensors(extra, config, model.encoder.out_channels[0])
+        return cls(model, SchedulerConfig(**config["scheduler"]), rig, extra.get("templates"), samp, config, head)
+
+    @property
+    def has_obstacle_head(self) -> bool:
+        return self.obstacle_head is not None
+
+    def _obstacle_prob(self, f8: torch.Tensor, hw: tuple[int, int]) -> torch.Tensor:
+        if self.obstacle_head is None:
+            raise ValueError("this checkpoint has no obstacle head (train one: python -m perception.obstacles)")
+        return torch.sigmoid(self.obstacle_head(f8, hw))
+
+    @torch.inference_mode()
+    def predict_obstacles(self, images) -> np.ndarray:
+        """images: (B, H, W, 3) uint8 RGB (or one (H, W, 3)) -> (B, H, W) float32 probability that
+        a pixel shows a vehicle (the obstacle head; ValueError without one)."""
+        x = self._images(images)
+        return self._obstacle_prob(self._net.encode(x).f8, tuple(x.shape[1:3])).float().numpy()
 
     @property
     def image_hw(self) -> tuple[int, int] | None:
@@ -120,9 +144,11 @@ class ContourDiffPolicy:
     @torch.inference_mode()
     def predict(self, images, command=None, k: int | None = None, sampler: str | None = None,
                 steps: int | None = None, obstacle_masks=None, templates=None, seed: int = 0,
-                return_trajectory: bool = False):
+                return_trajectory: bool = False, return_obstacles: bool = False):
         """images: (B, H, W, 3) uint8 RGB (or one (H, W, 3)) -> contours (B, K, N, 2) float32 numpy,
-        image-normalized coordinates. See the module docstring for the options."""
+        image-normalized coordinates; with return_obstacles, (contours, obstacle probabilities
+        (B, H, W) float32), and with return_trajectory the trajectory last. obstacle_masks: (B, H, W)
+        bool, or "predicted" (the obstacle head's). See the module docstring for the options."""
         s = self.sampling
         k = k or s.k
         sampler = sampler or s.sampler
@@ -135,6 +161,14 @@ class ContourDiffPolicy:
         m = self._net
         ctx0 = m.encode(x_img)
         ctx = m.repeat(ctx0, k)
+        want_pred = isinstance(obstacle_masks, str)
+        if want_pred and obstacle_masks != "predicted":
+            raise ValueError(f"obstacle_masks must be an array or 'predicted', got {obstacle_masks!r}")
+        prob = None
+        if want_pred or return_obstacles:
+            prob = self._obstacle_prob(ctx0.f8, tuple(x_img.shape[1:3])).float().numpy()
+            if want_pred:
+                obstacle_masks = prob > self.obstacle_head.config.threshold
         N = m.config.n_points
         sch = self.ddpm if sampler == "ddpm" else self.ddim
         T = sch.num_train_timesteps
@@ -195,9 +229,10 @@ class ContourDiffPolicy:
             if traj is not None:
                 traj.append(x.clone())
         c = m.normalizer.unnormalize(x).reshape(B, k, N, 2).float().numpy()
+        out = (c,) + ((prob,) if return_obstacles else ())
         if return_trajectory:
-            return c, [m.normalizer.unnormalize(t).reshape(B, k, N, 2).numpy() for t in traj]
-        return c
+            out += ([m.normalizer.unnormalize(t).reshape(B, k, N, 2).numpy() for t in traj],)
+        return out if len(out) > 1 else c
 
     def _guide(self, x: torch.Tensor, fields: torch.Tensor, weight: float) -> torch.Tensor:
         """Push points inside obstacles out along -grad(d) by (d + margin) * weight (pixels)."""

@@ -1,0 +1,86 @@
+"""The obstacle stop line: a corridor ends before the first footprint an obstacle in the image covers."""
+import cv2
+import numpy as np
+import pytest
+
+from corridor_planner import CorridorPlanner
+from corridor_planner.obstacle_stop import ObstacleStopConfig, obstacle_stop_lengths
+from corridor_planner.synthetic import future_poses
+from perception.camera import default_rig
+from perception.geometry import box_corners
+from perception.labels import make_label
+
+
+@pytest.fixture(scope="module")
+def rig():
+    return default_rig()
+
+
+def box_mask(rig, x, y, yaw=0.0, length=5.0, width=2.0, height=1.5):
+    """The rig image's pixels of a vehicle box (ground rectangle at (x, y, yaw), ego frame, m)."""
+    base = box_corners(np.array([[x, y, yaw]]), length, width)[0]
+    pts = np.concatenate([np.c_[base, np.zeros(4)], np.c_[base, np.full(4, height)]])
+    uv, ok = rig.project(pts)
+    assert ok.all()
+    m = np.zeros((rig.height, rig.width), np.uint8)
+    cv2.fillConvexPoly(m, np.rint(uv).astype(np.int32), 1)
+    return m.astype(bool)
+
+
+def straight_contours(rig, k=6):
+    lab = make_label(rig, future_poses("straight", speed=10.0, n=45), np.zeros((0, 4, 2)),
+                     np.zeros((rig.height, rig.width), bool), 0.1)
+    assert lab.valid
+    return np.stack([lab.contour] * k)
+
+
+def test_a_vehicle_ahead_in_the_lane_puts_the_stop_line_before_it(rig):
+    mask = box_mask(rig, 22.0, 0.0)  # rear bumper at x = 19.5 m
+    pl = CorridorPlanner(rig)
+    p = pl.plan_from_contours(straight_contours(rig), "follow_lane", speed=10.0, obstacle_mask=mask)
+    free = pl.plan_from_contours(straight_contours(rig), "follow_lane", speed=10.0)
+    stop = p.info["obstacle_stop_m"]
+    # 1 m plus one image row's worth of ground (2.2 m at 20 m) before the first covered sample point,
+    # which the 1-pixel resolution of the mask puts up to ~1.5 m behind the bumper
+    assert 16.5 <= stop <= 18.5
+    assert all(c.features.get("obstacle_stop_m") == pytest.approx(stop) for c in p.candidates)
+    assert free.info["obstacle_stop_m"] is None
+    assert free.candidates[free.selected].features["usable_length_m"] > 30.0
+    # the plan brakes and its front bumper stays behind the vehicle; without the mask it drives on
+    front = p.states[:, 0] + 2.5
+    assert front.max() <= 19.5 and p.states[-1, 3] < 2.0
+    assert free.states[-1, 3] > 8.0 and free.states[-1, 0] > 25.0
+    assert p.timings["obstacles"] < 20.0
+
+
+def test_vehicles_beside_the_corridor_do_not_stop_it(rig):
+    mask = box_mask(rig, 12.0, 3.75) | box_mask(rig, 25.0, -3.75)  # the lanes left and right
+    pl = CorridorPlanner(rig)
+    p = pl.plan_from_contours(straight_contours(rig), "follow_lane", speed=10.0, obstacle_mask=mask)
+    free = CorridorPlanner(rig).plan_from_contours(straight_contours(rig), "follow_lane", speed=10.0)
+    assert p.info["obstacle_stop_m"] is None
+    np.testing.assert_allclose(p.states, free.states, atol=1e-9)
+
+
+def test_stop_lengths_per_corridor_and_bad_masks(rig):
+    pl = CorridorPlanner(rig)
+    p = pl.plan_from_contours(straight_contours(rig, 2), "follow_lane", speed=10.0)
+    cors = [c.corridor for c in p.candidates] + [None]
+    cfg = ObstacleStopConfig()
+    near = obstacle_stop_lengths(cors, box_mask(rig, 12.0, 0.0), rig, cfg)
+    far = obstacle_stop_lengths(cors, box_mask(rig, 30.0, 0.0), rig, cfg)
+    assert near[2] is None and far[2] is None
+    assert near[0] == pytest.approx(near[1]) and 7.5 <= near[0] <= 9.0  # rear bumper at 9.5 m
+    assert 23.5 <= far[0] <= 26.5  # at 27.5 m
+    assert obstacle_stop_lengths(cors, np.zeros((rig.height, rig.width), bool), rig, cfg) == [None] * 3
+    with pytest.raises(ValueError, match="obstacle_mask"):
+        obstacle_stop_lengths(cors, np.zeros((10, 10), bool), rig, cfg)
+    with pytest.raises(ValueError, match="obstacle_mask"):
+        pl.plan_from_contours(straight_contours(rig), "follow_lane", speed=10.0, obstacle_mask=np.zeros((3, 3), bool))
+
+
+def test_the_stop_line_can_be_switched_off(rig):
+    mask = box_mask(rig, 22.0, 0.0)
+    pl = CorridorPlanner(rig, config=CorridorPlanner(rig).cfg.with_overrides(["obstacle_stop.enabled=false"]))
+    p = pl.plan_from_contours(straight_contours(rig), "follow_lane", speed=10.0, obstacle_mask=mask)
+    assert p.info["obstacle_stop_m"] is None and "obstacles" not in p.timings
