@@ -8,6 +8,7 @@ from corridor_planner.backproject import BackprojectConfig, GroundPolygon, backp
 from corridor_planner.corridor import Corridor, CorridorConfig, build_corridor
 from corridor_planner.modes import Manoeuvre, ManoeuvreConfig, ModeSelector, SelectorConfig, classify_manoeuvre
 from corridor_planner.mpc import MPC, MPCConfig, MPCResult, footprint_violation, to_highway_env_action
+from corridor_planner.obstacle_stop import ObstacleStopConfig, obstacle_stop_lengths
 from corridor_planner.planner import Candidate, CorridorPlanner, Plan, PlannerConfig, default_planner, plan
 
 __all__ = [
@@ -15,5 +16,6 @@ __all__ = [
     "Corridor", "CorridorConfig", "build_corridor",
     "Manoeuvre", "ManoeuvreConfig", "ModeSelector", "SelectorConfig", "classify_manoeuvre",
     "MPC", "MPCConfig", "MPCResult", "footprint_violation", "to_highway_env_action",
+    "ObstacleStopConfig", "obstacle_stop_lengths",
     "Candidate", "CorridorPlanner", "Plan", "PlannerConfig", "default_planner", "plan",
 ]

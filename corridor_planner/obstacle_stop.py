@@ -28,6 +28,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from perception.camera import CameraRig
+from perception.labels import EGO_LENGTH, EGO_WIDTH
 
 __all__ = ["ObstacleStopConfig", "obstacle_stop_lengths"]
 
@@ -45,8 +46,8 @@ class ObstacleStopConfig:
     min_visible_points: int = 4  # stations with fewer visible sample points are not judged
     grid_length: int = 5  # sample points along the footprint
     grid_width: int = 3  # ... and across it
-    vehicle_length_m: float = 5.0
-    vehicle_width_m: float = 2.0
+    vehicle_length_m: float = EGO_LENGTH
+    vehicle_width_m: float = EGO_WIDTH
     max_range_m: float = 60.0  # stations beyond this arc length are not judged (a few pixels far away)
     # in these planner contexts the tested footprint is widened by side_margin_m on each side (and
     # lengthened by as much ahead): a vehicle about to enter the path, not only one in it, stops

@@ -23,7 +23,7 @@ def box_mask(rig, x, y, yaw=0.0, length=5.0, width=2.0, height=1.5):
     uv, ok = rig.project(pts)
     assert ok.all()
     m = np.zeros((rig.height, rig.width), np.uint8)
-    cv2.fillConvexPoly(m, np.rint(uv).astype(np.int32), 1)
+    cv2.fillConvexPoly(m, cv2.convexHull(np.rint(uv).astype(np.int32)), 1)
     return m.astype(bool)
 
 
@@ -41,8 +41,8 @@ def test_a_vehicle_ahead_in_the_lane_puts_the_stop_line_before_it(rig):
     free = pl.plan_from_contours(straight_contours(rig), "follow_lane", speed=10.0)
     stop = p.info["obstacle_stop_m"]
     # 1 m plus one image row's worth of ground (2.2 m at 20 m) before the first covered sample point,
-    # which the 1-pixel resolution of the mask puts up to ~1.5 m behind the bumper
-    assert 16.5 <= stop <= 18.5
+    # which the mask's 1-pixel resolution puts within ~1 m of the bumper
+    assert 15.5 <= stop <= 18.5
     assert all(c.features.get("obstacle_stop_m") == pytest.approx(stop) for c in p.candidates)
     assert free.info["obstacle_stop_m"] is None
     assert free.candidates[free.selected].features["usable_length_m"] > 30.0
@@ -71,7 +71,7 @@ def test_stop_lengths_per_corridor_and_bad_masks(rig):
     far = obstacle_stop_lengths(cors, box_mask(rig, 30.0, 0.0), rig, cfg)
     assert near[2] is None and far[2] is None
     assert near[0] == pytest.approx(near[1]) and 7.5 <= near[0] <= 9.0  # rear bumper at 9.5 m
-    assert 23.5 <= far[0] <= 26.5  # at 27.5 m
+    assert 21.5 <= far[0] <= 26.5  # at 27.5 m: one row there is 3.8 m of ground
     assert obstacle_stop_lengths(cors, np.zeros((rig.height, rig.width), bool), rig, cfg) == [None] * 3
     with pytest.raises(ValueError, match="obstacle_mask"):
         obstacle_stop_lengths(cors, np.zeros((10, 10), bool), rig, cfg)
@@ -84,3 +84,16 @@ def test_the_stop_line_can_be_switched_off(rig):
     pl = CorridorPlanner(rig, config=CorridorPlanner(rig).cfg.with_overrides(["obstacle_stop.enabled=false"]))
     p = pl.plan_from_contours(straight_contours(rig), "follow_lane", speed=10.0, obstacle_mask=mask)
     assert p.info["obstacle_stop_m"] is None and "obstacles" not in p.timings
+
+
+def test_the_side_margin_widens_the_footprint_in_its_contexts_only(rig):
+    pl = CorridorPlanner(rig)
+    p = pl.plan_from_contours(straight_contours(rig, 1), "go_straight", speed=10.0)
+    cors = [p.candidates[0].corridor]
+    mask = box_mask(rig, 15.0, 2.3)  # its right side 1.3 m from the path's centre, 0.3 m from the car's side
+    plain = ObstacleStopConfig()
+    wide = ObstacleStopConfig(side_margin_m=1.0)
+    assert obstacle_stop_lengths(cors, mask, rig, plain, "intersection") == [None]
+    assert obstacle_stop_lengths(cors, mask, rig, wide, "multi_lane") == [None]
+    stop = obstacle_stop_lengths(cors, mask, rig, wide, "intersection")[0]
+    assert stop is not None and stop < 12.5  # before the box's rear at 12.5 m
