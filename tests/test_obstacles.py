@@ -27,17 +27,37 @@ CFG = ObstacleTrainConfig(iters=6, batch=8, val_interval=3, ckpt_interval=3, fra
 
 
 @pytest.fixture(scope="module")
-def head_run(tiny_dataset, tmp_path_factory):
+def plain_checkpoint(tmp_path_factory):
+    """The shipped checkpoint without its obstacle head."""
+    from perception.checkpoint import save_checkpoint
+
+    w, cfg, extra = load_checkpoint(DEFAULT_CHECKPOINT)
+    cfg.pop("obstacle_head", None)
+    out = tmp_path_factory.mktemp("plain") / "ck"
+    save_checkpoint(out, w, cfg, {k: v for k, v in extra.items() if not k.startswith("obstacle_head.")})
+    return out
+
+
+@pytest.fixture(scope="module")
+def head_run(tiny_dataset, tmp_path_factory, plain_checkpoint):
     out = tmp_path_factory.mktemp("oh") / "run"
-    res = train_obstacle_head(None, [str(tiny_dataset)], str(out), CFG, progress=False)
+    res = train_obstacle_head(str(plain_checkpoint), [str(tiny_dataset)], str(out), CFG, progress=False)
     return out, res
 
 
-def test_resume_after_kill_gives_the_same_head(head_run, tiny_dataset, tmp_path):
+def test_the_shipped_checkpoint_carries_a_head():
+    pol = ContourDiffPolicy.from_checkpoint(DEFAULT_CHECKPOINT)
+    assert pol.has_obstacle_head and pol.obstacle_head.config.threshold == 0.5
+    v = pol.meta["obstacle_head"]["val"]
+    assert v["step"] == pol.meta["obstacle_head"]["train"]["iters"] and v["precision"] > 0.7 and v["recall"] > 0.7
+
+
+def test_resume_after_kill_gives_the_same_head(head_run, tiny_dataset, tmp_path, plain_checkpoint):
     out, res = head_run
-    assert train_obstacle_head(None, [str(tiny_dataset)], str(tmp_path / "b"), CFG, progress=False, stop_at=4) is None
+    src = str(plain_checkpoint)
+    assert train_obstacle_head(src, [str(tiny_dataset)], str(tmp_path / "b"), CFG, progress=False, stop_at=4) is None
     assert not (tmp_path / "b" / "checkpoint").exists()
-    train_obstacle_head(None, [str(tiny_dataset)], str(tmp_path / "b"), CFG, progress=False)
+    train_obstacle_head(src, [str(tiny_dataset)], str(tmp_path / "b"), CFG, progress=False)
     wa, _, ea = load_checkpoint(out / "checkpoint")
     wb, _, eb = load_checkpoint(tmp_path / "b" / "checkpoint")
     heads = [k for k in ea if k.startswith("obstacle_head.")]
@@ -45,19 +65,19 @@ def test_resume_after_kill_gives_the_same_head(head_run, tiny_dataset, tmp_path)
     for k in heads:
         torch.testing.assert_close(ea[k], eb[k], rtol=0, atol=0)
     # the contour model's weights are copied unchanged
-    w0, _, _ = load_checkpoint(DEFAULT_CHECKPOINT)
+    w0, _, _ = load_checkpoint(plain_checkpoint)
     for k in w0:
         assert torch.equal(w0[k], wa[k])
     assert res["frames_train"] > 0 and res["frames_val"] > 0 and 0.0 <= res["val"]["iou"] <= 1.0
     rows = (out / "metrics.csv").read_text().strip().splitlines()
     assert rows[0].startswith("step,loss,iou") and len(rows) == 3  # steps 3 and 6
     with pytest.raises(ValueError, match="another configuration"):
-        train_obstacle_head(None, [str(tiny_dataset)], str(out), ObstacleTrainConfig(iters=7, batch=8), progress=False)
+        train_obstacle_head(src, [str(tiny_dataset)], str(out), ObstacleTrainConfig(iters=7, batch=8), progress=False)
 
 
-def test_a_checkpoint_with_a_head_samples_the_same_corridors(head_run, tiny_dataset):
+def test_a_checkpoint_with_a_head_samples_the_same_corridors(head_run, tiny_dataset, plain_checkpoint):
     out, _ = head_run
-    plain = ContourDiffPolicy.from_checkpoint(DEFAULT_CHECKPOINT)
+    plain = ContourDiffPolicy.from_checkpoint(plain_checkpoint)
     withh = ContourDiffPolicy.from_checkpoint(out / "checkpoint")
     assert withh.has_obstacle_head and not plain.has_obstacle_head
     z = np.load(sorted(tiny_dataset.glob("ep_*.npz"))[0])
