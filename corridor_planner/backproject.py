@@ -22,6 +22,7 @@ An unusable contour gives `ok=False` and a `reason`, never an exception.
 """
 from __future__ import annotations
 
+import json
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -48,6 +49,11 @@ class BackprojectConfig:
     blind_zone: bool = True  # add the unseen ground between the ego's footprint and the corridor
     blind_zone_depth_m: float = 1.0  # corridor depth (beyond its nearest x) used for the blind-zone hull
     blind_zone_pad_m: float = 0.1  # the ego's footprint is padded sideways by this in the blind zone
+    # fill only the part of that hull that no camera sees (within visible_range_m of the ego): ground
+    # a camera sees outside the corridor is not free, however near (the inside of a tight turn)
+    blind_zone_unseen_only: bool = False
+    visible_range_m: float = 12.0
+    visible_shrink_m: float = 0.3  # the seen ground is shrunk by this, so fill and corridor overlap
     ego_length_m: float = EGO_LENGTH
     ego_width_m: float = EGO_WIDTH
 
@@ -141,12 +147,41 @@ def ego_footprint(length: float = EGO_LENGTH, width: float = EGO_WIDTH) -> Polyg
     return box(-length / 2, -width / 2, length / 2, width / 2)
 
 
-def add_blind_zone(poly: Polygon, cfg: BackprojectConfig = BackprojectConfig()) -> Polygon:
-    """Union of `poly` with the hull of the ego's footprint and the nearest part of `poly`."""
+_VISIBLE: dict = {}
+
+
+def visible_ground(rig: CameraRig, range_m: float = 12.0) -> Polygon:
+    """The ground (ego frame, m) that the rig's cameras see within range_m of each camera: per
+    camera, from the ground under its bottom image row out to range_m along each column's azimuth
+    (cached per rig and range)."""
+    key = (json.dumps(rig.to_dict(), sort_keys=True), float(range_m))
+    if key not in _VISIBLE:
+        parts = []
+        for cam in rig.cameras:
+            W, H = cam.intrinsics.width, cam.intrinsics.height
+            u = np.linspace(-0.5, W - 0.5, 33)
+            near, ok = cam.backproject(np.stack([u, np.full_like(u, H - 0.5)], 1), max_range=range_m, clip=True)
+            d = cam.rays_ego(np.stack([u, np.full_like(u, H - 0.5)], 1))[:, :2]
+            far = cam.position[:2] + range_m * d / np.linalg.norm(d, axis=1, keepdims=True)
+            ring = np.concatenate([near, far[::-1]])
+            if np.isfinite(ring).all():
+                g = shapely.make_valid(Polygon(ring))
+                parts.append(g)
+        _VISIBLE[key] = shapely.union_all(parts) if parts else Polygon()
+    return _VISIBLE[key]
+
+
+def add_blind_zone(poly: Polygon, cfg: BackprojectConfig = BackprojectConfig(), rig: CameraRig | None = None) -> Polygon:
+    """Union of `poly` with the hull of the ego's footprint and the nearest part of `poly` (with
+    `blind_zone_unseen_only` and a rig: only the part of the hull that no camera sees, plus the
+    ego's own footprint)."""
     foot = ego_footprint(cfg.ego_length_m, cfg.ego_width_m + 2 * cfg.blind_zone_pad_m)
     x0 = poly.bounds[0]
     band = poly.intersection(box(x0 - 1.0, -1e4, x0 + cfg.blind_zone_depth_m, 1e4))
     hull = shapely.union(foot, band).convex_hull
+    if cfg.blind_zone_unseen_only and rig is not None:
+        seen = visible_ground(rig, cfg.visible_range_m).buffer(-cfg.visible_shrink_m)
+        hull = shapely.union(hull.difference(seen), foot)
     out = shapely.union(poly, hull)
     out = _repair(out, np.zeros(2)) if not isinstance(out, Polygon) or not out.is_valid else out
     return out
@@ -207,7 +242,7 @@ def backproject_contour(rig: CameraRig, contour: np.ndarray,
     foot = ego_footprint(cfg.ego_length_m, cfg.ego_width_m)
     if gpoly.distance(foot) > cfg.max_start_gap_m:
         return GroundPolygon(False, "detached_from_ego", visible=gpoly, clipped_fraction=clipped)
-    full = add_blind_zone(gpoly, cfg) if cfg.blind_zone else gpoly
+    full = add_blind_zone(gpoly, cfg, rig) if cfg.blind_zone else gpoly
     if full is None or full.is_empty:
         return GroundPolygon(False, "empty_after_repair", visible=gpoly, clipped_fraction=clipped)
     return GroundPolygon(True, "ok", full, gpoly, clipped)

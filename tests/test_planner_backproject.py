@@ -129,3 +129,24 @@ def test_distinct_row_check_equals_np_unique():
     # two distinct rows repeated, and a collinear line of three: the rule counts rows, not area
     assert _distinct_rows_below_3(np.array([[0.0, 0.0], [1.0, 1.0]] * 25))
     assert not _distinct_rows_below_3(np.array([[0.0, 0.0], [1.0, 1.0], [2.0, 2.0]]))
+
+
+@pytest.mark.parametrize("kind", ["straight", "left_turn", "right_turn"])
+def test_unseen_only_blind_zone_fills_no_seen_ground(rig, kind):
+    from corridor_planner.backproject import visible_ground
+
+    fut = future_poses(kind, speed=6.0, dt=0.1, n=40, radius_m=10.0)
+    lab = make_label(rig, fut, np.zeros((0, 4, 2)), np.zeros((rig.height, rig.width), bool), 0.1)
+    cfg = BackprojectConfig(blind_zone_unseen_only=True)
+    g, gu = backproject_contour(rig, lab.contour), backproject_contour(rig, lab.contour, cfg)
+    assert g.ok and gu.ok
+    assert gu.polygon.buffer(1e-6).covers(box(-2.5, -1.0, 2.5, 1.0))  # the ego stands there
+    seen = visible_ground(rig, cfg.visible_range_m).buffer(-cfg.visible_shrink_m)
+    added = gu.polygon.difference(gu.visible.buffer(1e-6))
+    assert added.intersection(seen).area < 1e-3  # the fill lies on unseen ground only
+    assert gu.polygon.difference(g.polygon.buffer(1e-6)).area < 1e-3  # never more than the full hull
+    # the car's own near future is still inside: the MPC's first stages need it
+    near = future_footprints(fut, LabelConfig(), 0.1)
+    near = near[np.linalg.norm(near.mean(1), axis=1) < 10.0].reshape(-1, 2)
+    assert shapely.distance(shapely.points(near), gu.polygon).max() < 0.12
+    assert build_corridor(gu.polygon).ok
