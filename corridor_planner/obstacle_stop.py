@@ -81,7 +81,8 @@ def obstacle_stop_lengths(corridors, obstacle_mask: np.ndarray, rig: CameraRig,
     om = np.asarray(obstacle_mask)
     if om.ndim != 2 or om.shape != (rig.height, rig.width):
         raise ValueError(f"obstacle_mask must be the rig's (H, W) = {(rig.height, rig.width)}, got {om.shape}")
-    om = om.astype(bool)
+    if om.dtype != bool:
+        raise ValueError(f"obstacle_mask must be bool (threshold a probability map first), got dtype {om.dtype}")
     out: list[float | None] = [None] * len(corridors)
     if not om.any():
         return out

@@ -463,7 +463,9 @@ class CorridorPlanner:
             if om.shape != (self.rig.height, self.rig.width):
                 raise ValueError(f"obstacle_mask must be the rig's (H, W) = {(self.rig.height, self.rig.width)}, "
                                  f"got {om.shape}")
-            obstacle_mask = om.astype(bool)
+            if om.dtype != bool:
+                raise ValueError(f"obstacle_mask must be bool (threshold a probability map first), got dtype {om.dtype}")
+            obstacle_mask = om
         return self._plan(grounds, list(c), cmd, v, vt, elapsed_s, ego_motion, context, timings, t0,
                           planned=planned, obstacle_mask=obstacle_mask)
 

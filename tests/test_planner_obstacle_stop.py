@@ -77,6 +77,11 @@ def test_stop_lengths_per_corridor_and_bad_masks(rig):
         obstacle_stop_lengths(cors, np.zeros((10, 10), bool), rig, cfg)
     with pytest.raises(ValueError, match="obstacle_mask"):
         pl.plan_from_contours(straight_contours(rig), "follow_lane", speed=10.0, obstacle_mask=np.zeros((3, 3), bool))
+    with pytest.raises(ValueError, match="dtype float32"):
+        pl.plan_from_contours(straight_contours(rig), "follow_lane", speed=10.0,
+                              obstacle_mask=np.full((rig.height, rig.width), 0.2, np.float32))
+    with pytest.raises(ValueError, match="bool"):
+        obstacle_stop_lengths(cors, np.zeros((rig.height, rig.width), np.uint8), rig, cfg)
 
 
 def test_the_stop_line_can_be_switched_off(rig):
