@@ -371,7 +371,7 @@ class ContourDiffPlanner(_MPCPlanner):
         if want:
             c, prob = c
             self.last_contours = c[0]
-            return c[0], prob[0] > self.policy.obstacle_head.config.threshold
+            return c[0], prob[0] > self.cp.obstacle_threshold(self.policy)
         self.last_contours = c[0]
         return c[0]
 

@@ -36,6 +36,7 @@ __all__ = ["ObstacleStopConfig", "obstacle_stop_lengths"]
 @dataclass(frozen=True)
 class ObstacleStopConfig:
     enabled: bool = True  # plan() uses the model's obstacle head when the checkpoint has one
+    threshold: float | None = None  # the head's probability threshold for the mask (None: the head's own)
     step_m: float = 1.0  # station spacing along the centre line
     cover_fraction: float = 0.25  # share of a footprint's visible points on obstacle pixels that covers it
     margin_m: float = 1.0  # the stop line lies this far before the nearest covered point ...

@@ -327,10 +327,10 @@ class CorridorPlanner:
                                 seed=seed, return_obstacles=want_obs)
                 if want_obs:
                     r, prob = r
-                    self.last_obstacle_mask = prob[0] > pol.obstacle_head.config.threshold
+                    self.last_obstacle_mask = prob[0] > self.obstacle_threshold(pol)
                 out.append(r[0])
             if want_obs and self.last_obstacle_mask is None:
-                self.last_obstacle_mask = pol.predict_obstacles(image)[0] > pol.obstacle_head.config.threshold
+                self.last_obstacle_mask = pol.predict_obstacles(image)[0] > self.obstacle_threshold(pol)
             if n_tpl > 0:
                 out.append(pol.predict(image, None, k=n_tpl, sampler=cfg.sampler, steps=cfg.steps, seed=seed + 7919,
                                        templates=[command])[0])
@@ -340,6 +340,12 @@ class CorridorPlanner:
 
                 torch.set_num_threads(threads)
         return np.concatenate(out, 0)
+
+    def obstacle_threshold(self, policy) -> float:
+        """The probability above which the obstacle head's pixels are obstacles: the planner's
+        `obstacle_stop.threshold`, else the head's own."""
+        t = self.cfg.obstacle_stop.threshold
+        return float(policy.obstacle_head.config.threshold if t is None else t)
 
     def reset(self):
         """Forget everything carried across frames (a new episode); the loaded model stays."""

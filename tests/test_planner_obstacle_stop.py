@@ -102,3 +102,12 @@ def test_the_side_margin_widens_the_footprint_in_its_contexts_only(rig):
     assert obstacle_stop_lengths(cors, mask, rig, wide, "multi_lane") == [None]
     stop = obstacle_stop_lengths(cors, mask, rig, wide, "intersection")[0]
     assert stop is not None and stop < 12.5  # before the box's rear at 12.5 m
+
+
+def test_the_planner_can_override_the_heads_threshold(rig):
+    from types import SimpleNamespace
+
+    head = SimpleNamespace(obstacle_head=SimpleNamespace(config=SimpleNamespace(threshold=0.5)))
+    assert CorridorPlanner(rig).obstacle_threshold(head) == 0.5
+    cfg = CorridorPlanner(rig).cfg.with_overrides(["obstacle_stop.threshold=0.3"])
+    assert CorridorPlanner(rig, config=cfg).obstacle_threshold(head) == 0.3
