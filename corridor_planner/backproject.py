@@ -22,7 +22,7 @@ An unusable contour gives `ok=False` and a `reason`, never an exception.
 """
 from __future__ import annotations
 
-import json
+import functools
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -147,28 +147,23 @@ def ego_footprint(length: float = EGO_LENGTH, width: float = EGO_WIDTH) -> Polyg
     return box(-length / 2, -width / 2, length / 2, width / 2)
 
 
-_VISIBLE: dict = {}
-
-
+@functools.lru_cache(maxsize=16)
 def visible_ground(rig: CameraRig, range_m: float = 12.0) -> Polygon:
     """The ground (ego frame, m) that the rig's cameras see within range_m of each camera: per
     camera, from the ground under its bottom image row out to range_m along each column's azimuth
-    (cached per rig and range)."""
-    key = (json.dumps(rig.to_dict(), sort_keys=True), float(range_m))
-    if key not in _VISIBLE:
-        parts = []
-        for cam in rig.cameras:
-            W, H = cam.intrinsics.width, cam.intrinsics.height
-            u = np.linspace(-0.5, W - 0.5, 33)
-            near, ok = cam.backproject(np.stack([u, np.full_like(u, H - 0.5)], 1), max_range=range_m, clip=True)
-            d = cam.rays_ego(np.stack([u, np.full_like(u, H - 0.5)], 1))[:, :2]
-            far = cam.position[:2] + range_m * d / np.linalg.norm(d, axis=1, keepdims=True)
-            ring = np.concatenate([near, far[::-1]])
-            if np.isfinite(ring).all():
-                g = shapely.make_valid(Polygon(ring))
-                parts.append(g)
-        _VISIBLE[key] = shapely.union_all(parts) if parts else Polygon()
-    return _VISIBLE[key]
+    (cached per rig and range; rigs are frozen, hence hashable)."""
+    parts = []
+    for cam in rig.cameras:
+        W, H = cam.intrinsics.width, cam.intrinsics.height
+        u = np.linspace(-0.5, W - 0.5, 33)
+        px = np.stack([u, np.full_like(u, H - 0.5)], 1)
+        near, _ = cam.backproject(px, max_range=range_m, clip=True)
+        d = cam.rays_ego(px)[:, :2]
+        far = cam.position[:2] + range_m * d / np.linalg.norm(d, axis=1, keepdims=True)
+        ring = np.concatenate([near, far[::-1]])
+        if np.isfinite(ring).all():
+            parts.append(shapely.make_valid(Polygon(ring)))
+    return shapely.union_all(parts) if parts else Polygon()
 
 
 def add_blind_zone(poly: Polygon, cfg: BackprojectConfig = BackprojectConfig(), rig: CameraRig | None = None) -> Polygon:

@@ -329,11 +329,14 @@ class CorridorPlanner:
                     r, prob = r
                     self.last_obstacle_mask = prob[0] > self.obstacle_threshold(pol)
                 out.append(r[0])
-            if want_obs and self.last_obstacle_mask is None:
-                self.last_obstacle_mask = pol.predict_obstacles(image)[0] > self.obstacle_threshold(pol)
-            if n_tpl > 0:
-                out.append(pol.predict(image, None, k=n_tpl, sampler=cfg.sampler, steps=cfg.steps, seed=seed + 7919,
-                                       templates=[command])[0])
+            if n_tpl > 0:  # all samples from templates: this pass gives the mask
+                need = want_obs and self.last_obstacle_mask is None
+                r = pol.predict(image, None, k=n_tpl, sampler=cfg.sampler, steps=cfg.steps, seed=seed + 7919,
+                                templates=[command], return_obstacles=need)
+                if need:
+                    r, prob = r
+                    self.last_obstacle_mask = prob[0] > self.obstacle_threshold(pol)
+                out.append(r[0])
         finally:
             if threads is not None:
                 import torch

@@ -41,6 +41,7 @@ from perception.commands import COMMANDS, INTERSECTION_COMMANDS, MULTILANE_COMMA
 from perception.data import CorridorDataset, atomic_write_bytes, atomic_write_json, manifest_hash
 from perception.manoeuvre import classify_contour, family_of
 from perception.metrics import contours_to_masks, image_metrics
+from perception.obstacles import mask_counts, scores_from_counts
 from perception.policy import DEFAULT_CHECKPOINT, ContourDiffPolicy
 
 SHIPPED = DEFAULT_CHECKPOINT.parent
@@ -164,10 +165,9 @@ def evaluate(data_dir: str, out_json: str, checkpoint: str | None = None, segmen
             "obstacle_guidance_class_conditioned": policy.predict(img, cmd, k=k, seed=s, obstacle_masks=om),
         }
         if policy.has_obstacle_head:
-            pm = policy.predict_obstacles(img)[0] > policy.obstacle_head.config.threshold
-            outs["obstacle_guidance_predicted"] = policy.predict(img, None, k=k, seed=s, obstacle_masks=pm[None])
-            t = d["obstacle_mask"]
-            oh_counts += [(pm & t).sum(), (pm & ~t).sum(), (~pm & t).sum()]
+            outs["obstacle_guidance_predicted"], prob = policy.predict(img, None, k=k, seed=s, obstacle_masks="predicted",
+                                                                       return_obstacles=True)
+            oh_counts += mask_counts(prob[0] > policy.obstacle_head.config.threshold, d["obstacle_mask"])
         for v, cs in outs.items():
             r = image_metrics(contours_to_masks(cs[0], H, W), d["mask"], d["obstacle_mask"], d["road_mask"])
             r["scenario"] = sc
@@ -213,12 +213,7 @@ def evaluate(data_dir: str, out_json: str, checkpoint: str | None = None, segmen
         "seconds": time.time() - t0,
     }
     if policy.has_obstacle_head:
-        tp, fp, fn = oh_counts
-        nan = float("nan")
-        res["obstacle_head"] = {"iou": tp / (tp + fp + fn) if tp + fp + fn else nan,
-                                "precision": tp / (tp + fp) if tp + fp else nan,
-                                "recall": tp / (tp + fn) if tp + fn else nan,
-                                "threshold": policy.obstacle_head.config.threshold}
+        res["obstacle_head"] = {**scores_from_counts(oh_counts), "threshold": policy.obstacle_head.config.threshold}
     out = Path(out_json)
     atomic_write_json(out, json.loads(json.dumps(res, default=float).replace("NaN", "null")))
     atomic_write_bytes(out.with_suffix(".md"), lambda f: f.write(markdown(res).encode()))

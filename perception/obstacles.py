@@ -24,7 +24,6 @@ RUN/ gets metrics.csv (validation figures during training), state.safetensors + 
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import shutil
 import sys
@@ -80,19 +79,26 @@ def head_from_tensors(extra: dict[str, torch.Tensor], config: dict, in_channels:
     return head.eval()
 
 
-def mask_scores(prob: np.ndarray, target: np.ndarray, threshold: float = 0.5) -> dict:
-    """Pixel counts over a batch: prob (B, H, W) float in [0, 1], target (B, H, W) bool ->
-    {iou, precision, recall} of `prob > threshold` (pooled over all pixels; NaN without positives)."""
-    pred = np.asarray(prob) > threshold
-    t = np.asarray(target, dtype=bool)
-    if pred.shape != t.shape:
-        raise ValueError(f"prediction {pred.shape} and target {t.shape} differ in shape")
-    tp = float((pred & t).sum())
-    fp = float((pred & ~t).sum())
-    fn = float((~pred & t).sum())
+def mask_counts(pred: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """(tp, fp, fn) pixel counts (3,) of a predicted bool mask against a target of the same shape."""
+    p, t = np.asarray(pred, dtype=bool), np.asarray(target, dtype=bool)
+    if p.shape != t.shape:
+        raise ValueError(f"prediction {p.shape} and target {t.shape} differ in shape")
+    return np.array([(p & t).sum(), (p & ~t).sum(), (~p & t).sum()], np.float64)
+
+
+def scores_from_counts(counts) -> dict:
+    """(tp, fp, fn) -> {iou, precision, recall} (NaN where undefined)."""
+    tp, fp, fn = (float(x) for x in counts)
     nan = float("nan")
     return {"iou": tp / (tp + fp + fn) if tp + fp + fn else nan, "precision": tp / (tp + fp) if tp + fp else nan,
             "recall": tp / (tp + fn) if tp + fn else nan}
+
+
+def mask_scores(prob: np.ndarray, target: np.ndarray, threshold: float = 0.5) -> dict:
+    """Pixel counts over a batch: prob (B, H, W) float in [0, 1], target (B, H, W) bool ->
+    {iou, precision, recall} of `prob > threshold` (pooled over all pixels; NaN without positives)."""
+    return scores_from_counts(mask_counts(np.asarray(prob) > threshold, target))
 
 
 # ---------------------------------------------------------------------------------------------- training
@@ -192,6 +198,7 @@ def train_obstacle_head(checkpoint: str | None, data_dirs, out: str, cfg: Obstac
     from perception.checkpoint import load_checkpoint, load_tensors, save_checkpoint, save_tensors
     from perception.data import atomic_write_json
     from perception.policy import DEFAULT_CHECKPOINT, ContourDiffPolicy
+    from perception.train import append_metrics_row
 
     torch.set_num_threads(cfg.threads)
     run = Path(out)
@@ -259,13 +266,7 @@ def train_obstacle_head(checkpoint: str | None, data_dirs, out: str, cfg: Obstac
             last = {"step": step, "loss": float(loss.detach()), **validate(head, data["val"], cfg.head.threshold, (H, W)),
                     "elapsed_s": round(time.time() - t0, 1)}
             head.train()
-            new = not metrics_csv.exists()
-            with open(metrics_csv, "a", newline="") as f:
-                w = csv.DictWriter(f, fieldnames=list(last))
-                if new:
-                    w.writeheader()
-                w.writerow(last)
-            tqdm.write(json.dumps(last), file=sys.stderr)
+            append_metrics_row(metrics_csv, last)
         if step % cfg.ckpt_interval == 0 or step == cfg.iters or step == stop_at:
             save_state()
         if step == stop_at:

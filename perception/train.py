@@ -83,6 +83,17 @@ def _as_dirs(data_dirs) -> list[str]:
     return [str(d) for d in dirs]
 
 
+def append_metrics_row(path: Path, row: dict) -> None:
+    """Append one validation row to a metrics CSV (header written with the first row) and echo it."""
+    new = not path.exists()
+    with open(path, "a", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(row))
+        if new:
+            w.writeheader()
+        w.writerow(row)
+    tqdm.write(json.dumps(row), file=sys.stderr)
+
+
 def training_command(command: int, contour: np.ndarray, rig: CameraRig) -> int:
     """TrainConfig.lane_change_tokens == "label": a lane-change episode's frame keeps its lane
     change where its label contour ((N, 2) normalized, rig image) is compatible with it
@@ -400,13 +411,7 @@ def train(data_dir, run_dir: str, cfg: TrainConfig, progress: bool = True, stop_
             ema_model.load_state_dict(ema.shadow)
             row = {"step": step, "loss": float(loss.item()), "elapsed_s": round(elapsed, 1),
                    **validate(method, ema_model, val_set, rig_dict)}
-            new = not metrics_csv.exists()
-            with open(metrics_csv, "a", newline="") as f:
-                w = csv.DictWriter(f, fieldnames=list(row))
-                if new:
-                    w.writeheader()
-                w.writerow(row)
-            tqdm.write(json.dumps(row), file=sys.stderr)
+            append_metrics_row(metrics_csv, row)
         if step % cfg.ckpt_interval == 0 or step == end or row is not None:
             save_state()
             save_ema_checkpoint({"step": step, "train_elapsed_s": round(elapsed, 1),
