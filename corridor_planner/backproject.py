@@ -69,6 +69,9 @@ class GroundPolygon:
     too_small_ground, detached_from_ego, empty_after_repair).
     polygon: shapely Polygon in the ego frame (m) or None; visible: the same without the blind zone.
     clipped_fraction: share of the densified vertices clipped at the horizon / max range.
+    blind_zone: how the blind zone was filled: "hull", "memory" (the hull less the remembered
+    blocked ground, corridor_planner.ground_memory), "hull_disconnected" (the memory would have cut
+    the corridor off from the ego, so the plain hull was used) or "none".
     """
 
     ok: bool
@@ -76,6 +79,7 @@ class GroundPolygon:
     polygon: Polygon | None = None
     visible: Polygon | None = None
     clipped_fraction: float = 0.0
+    blind_zone: str = "none"
 
     @property
     def exterior(self) -> np.ndarray | None:
@@ -166,10 +170,13 @@ def visible_ground(rig: CameraRig, range_m: float = 12.0) -> Polygon:
     return shapely.union_all(parts) if parts else Polygon()
 
 
-def add_blind_zone(poly: Polygon, cfg: BackprojectConfig = BackprojectConfig(), rig: CameraRig | None = None) -> Polygon:
-    """Union of `poly` with the hull of the ego's footprint and the nearest part of `poly` (with
-    `blind_zone_unseen_only` and a rig: only the part of the hull that no camera sees, plus the
-    ego's own footprint)."""
+def add_blind_zone(poly: Polygon, cfg: BackprojectConfig = BackprojectConfig(), rig: CameraRig | None = None,
+                   blocked=None, return_kind: bool = False):
+    """Union of `poly` (ego frame, m) with the hull of the ego's footprint and the nearest part of
+    `poly` (with `blind_zone_unseen_only` and a rig: only the part of the hull that no camera sees,
+    plus the ego's own footprint). blocked: ground known not to be free (shapely geometry, ego frame,
+    m; corridor_planner.ground_memory), left out of the hull unless that cuts `poly` off from the
+    footprint. return_kind: also return "hull", "memory" or "hull_disconnected"."""
     foot = ego_footprint(cfg.ego_length_m, cfg.ego_width_m + 2 * cfg.blind_zone_pad_m)
     x0 = poly.bounds[0]
     band = poly.intersection(box(x0 - 1.0, -1e4, x0 + cfg.blind_zone_depth_m, 1e4))
@@ -177,14 +184,30 @@ def add_blind_zone(poly: Polygon, cfg: BackprojectConfig = BackprojectConfig(), 
     if cfg.blind_zone_unseen_only and rig is not None:
         seen = visible_ground(rig, cfg.visible_range_m).buffer(-cfg.visible_shrink_m)
         hull = shapely.union(hull.difference(seen), foot)
-    out = shapely.union(poly, hull)
-    out = _repair(out, np.zeros(2)) if not isinstance(out, Polygon) or not out.is_valid else out
-    return out
+    kind = "hull"
+    if blocked is not None and not blocked.is_empty and hull.intersects(blocked):
+        out = shapely.union_all([poly, hull.difference(blocked), foot])
+        if not out.is_valid:
+            out = shapely.make_valid(out)
+        if not isinstance(out, Polygon):  # islands of the hull that the memory cut off go
+            parts = [g for g in shapely.get_parts(out) if isinstance(g, Polygon) and g.contains(foot.centroid)]
+            # poly is connected, so it lies in one part: the ego's, or the memory cut it off
+            out = parts[0] if parts and parts[0].contains(poly.representative_point()) else None
+        if out is not None:
+            kind = "memory"
+            out = _drop_small_holes(out, 1.0)
+        else:
+            kind = "hull_disconnected"
+    if kind != "memory":
+        out = shapely.union(poly, hull)
+        out = _repair(out, np.zeros(2)) if not isinstance(out, Polygon) or not out.is_valid else out
+    return (out, kind) if return_kind else out
 
 
 def backproject_contour(rig: CameraRig, contour: np.ndarray,
-                        cfg: BackprojectConfig = BackprojectConfig()) -> GroundPolygon:
+                        cfg: BackprojectConfig = BackprojectConfig(), blocked=None) -> GroundPolygon:
     """One contour (N, 2), normalized coordinates of the stitched rig image -> GroundPolygon (ego frame, m).
+    blocked: ground known not to be free (ego frame, m), left out of the blind-zone fill (add_blind_zone).
 
     Never raises for a bad contour value (NaN, degenerate, above the horizon): returns ok=False with
     a reason. Raises ValueError only when `contour` is not an (N, 2) array.
@@ -237,10 +260,10 @@ def backproject_contour(rig: CameraRig, contour: np.ndarray,
     foot = ego_footprint(cfg.ego_length_m, cfg.ego_width_m)
     if gpoly.distance(foot) > cfg.max_start_gap_m:
         return GroundPolygon(False, "detached_from_ego", visible=gpoly, clipped_fraction=clipped)
-    full = add_blind_zone(gpoly, cfg, rig) if cfg.blind_zone else gpoly
+    full, kind = add_blind_zone(gpoly, cfg, rig, blocked, return_kind=True) if cfg.blind_zone else (gpoly, "none")
     if full is None or full.is_empty:
         return GroundPolygon(False, "empty_after_repair", visible=gpoly, clipped_fraction=clipped)
-    return GroundPolygon(True, "ok", full, gpoly, clipped)
+    return GroundPolygon(True, "ok", full, gpoly, clipped, kind)
 
 
 def project_polygon_to_contour(rig: CameraRig, polygon_ego, n: int = 50):

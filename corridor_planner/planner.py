@@ -44,10 +44,13 @@ import numpy as np
 from corridor_planner.backproject import (BackprojectConfig, GroundPolygon, backproject_contour,
                                           polygon_exterior, project_polygon_to_contour)
 from corridor_planner.corridor import Corridor, CorridorConfig, build_corridor
+from corridor_planner.ground_memory import GroundMemory, GroundMemoryConfig
 from corridor_planner.modes import (CandidateView, Manoeuvre, ManoeuvreConfig, ModeSelector,
                                     SelectorConfig, capped, classify_manoeuvre)
 from corridor_planner.mpc import MPC, MPCConfig, MPCResult, footprint_violation, to_highway_env_action
 from corridor_planner.obstacle_stop import ObstacleStopConfig, obstacle_stop_lengths
+from corridor_planner.obstacle_tracks import (ObstacleTrackConfig, ObstacleTracker, crossing_stop_lengths,
+                                              detect_obstacles)
 from perception.camera import CameraRig, default_rig
 from perception.commands import COMMANDS, command_id
 from perception.contour import N_POINTS
@@ -65,6 +68,12 @@ class PlannerConfig:
     selector: SelectorConfig = field(default_factory=SelectorConfig)
     mpc: MPCConfig = field(default_factory=MPCConfig)
     obstacle_stop: ObstacleStopConfig = field(default_factory=ObstacleStopConfig)
+    # the blind-zone fill leaves out ground an earlier frame saw outside every corridor
+    # (corridor_planner.ground_memory; needs odometry: ego_motion, or the previous plan followed)
+    ground_memory: GroundMemoryConfig = field(default_factory=GroundMemoryConfig)
+    # moving obstacles followed across calls in the obstacle mask; in their contexts a corridor
+    # stops before the path of any of them (corridor_planner.obstacle_tracks; needs odometry)
+    obstacle_tracks: ObstacleTrackConfig = field(default_factory=ObstacleTrackConfig)
     backend: str = "osqp"  # "osqp" (default) or "casadi" (reference)
     # contexts in which a braking fallback is held: its shift stays the next solve's linearisation
     # point (MPC.solve(rewarm_after_brake=False)), so the car keeps braking until a plan of the
@@ -276,6 +285,8 @@ class CorridorPlanner:
         self._last_plan: Plan | None = None
         self._u_prev = np.zeros(2)
         self._lane_change: tuple[str, np.ndarray, bool] | None = None  # (command, pose since its start, done)
+        self.ground_memory = GroundMemory(config.ground_memory)
+        self.tracker = ObstacleTracker(config.obstacle_tracks)
 
     # ---- the model ------------------------------------------------------------------------------
     def _adopt_policy_rig(self):
@@ -358,6 +369,8 @@ class CorridorPlanner:
         self._last_plan = None
         self._u_prev = np.zeros(2)
         self._lane_change = None
+        self.ground_memory.reset()
+        self.tracker.reset()
 
     # ---- validation ---------------------------------------------------------------------------
     def validate_image(self, image) -> np.ndarray:
@@ -460,10 +473,15 @@ class CorridorPlanner:
         c = self._validate_contours(contours)
         timings = {"validate": _ms(t0)}
         t1 = time.perf_counter()
+        memory = self.ground_memory if self.cfg.ground_memory.enabled and self.cfg.backproject.blind_zone else None
+        blocked = None
+        if memory is not None:
+            memory.move(self._motion(self._elapsed(elapsed_s), ego_motion))
+            blocked = memory.near_ego()
         grounds = []
         for ci in c:
             try:
-                grounds.append(backproject_contour(self.rig, ci, self.cfg.backproject))
+                grounds.append(backproject_contour(self.rig, ci, self.cfg.backproject, blocked))
             except Exception as e:  # a pathological sample must not take the planner down
                 grounds.append(GroundPolygon(False, f"error:{type(e).__name__}"))
         timings["backproject"] = _ms(t1)
@@ -475,8 +493,22 @@ class CorridorPlanner:
             if om.dtype != bool:
                 raise ValueError(f"obstacle_mask must be bool (threshold a probability map first), got dtype {om.dtype}")
             obstacle_mask = om
-        return self._plan(grounds, list(c), cmd, v, vt, elapsed_s, ego_motion, context, timings, t0,
+        plan = self._plan(grounds, list(c), cmd, v, vt, elapsed_s, ego_motion, context, timings, t0,
                           planned=planned, obstacle_mask=obstacle_mask)
+        if memory is not None:
+            t1 = time.perf_counter()
+            kinds = [g.blind_zone for g in grounds if g.ok]
+            plan.info["blind_zone"] = {k: kinds.count(k) for k in sorted(set(kinds))}
+            sel = plan.selected
+            plan.info["blind_zone_selected"] = grounds[sel].blind_zone if sel >= 0 else None
+            try:
+                memory.update(self.rig, [g.visible for g in grounds if g.ok])
+            except Exception as e:  # a geometry failure forgets the memory, never the plan
+                memory.reset()
+                plan.info["ground_memory_error"] = type(e).__name__
+            plan.timings["memory"] = _ms(t1)
+            plan.timings["total"] = _ms(t0)
+        return plan
 
     def plan_from_polygons(self, polygons, command: str | int, *, speed: float,
                            target_speed: float | None = None, elapsed_s: float | None = None,
@@ -621,6 +653,12 @@ class CorridorPlanner:
                     if stop < view.corridor.usable_length:
                         view.corridor = cand.corridor = capped(view.corridor, stop)
             timings["obstacles"] = _ms(t1)
+        moving = None
+        if obstacle_mask is not None and cfg.obstacle_tracks.enabled:
+            t1 = time.perf_counter()
+            self.tracker.update(detect_obstacles(obstacle_mask, self.rig, cfg.obstacle_tracks), motion, elapsed)
+            moving = self.tracker.moving()
+            timings["tracks"] = _ms(t1)
         t1 = time.perf_counter()
         sel = self.selector.select(views, cmd, motion, context)
         for i, cand in enumerate(cands):
@@ -632,6 +670,13 @@ class CorridorPlanner:
         t1 = time.perf_counter()
         guess = self.mpc.shifted_guess(motion, elapsed) if (self._last_plan is not None and motion is not None) else None
         cor = sel.corridor
+        crossing = None
+        if cor is not None and moving and context in cfg.obstacle_tracks.contexts:
+            # after the selection, so that it also holds for a kept corridor: the car yields on
+            # whichever corridor it drives
+            crossing = crossing_stop_lengths([cor], moving, cfg.obstacle_tracks)[0]
+            if crossing is not None and crossing < cor.usable_length:
+                cor = capped(cor, crossing)
         if cor is None:
             # no corridor at all: brake (the MPC's fallback), checked against the best candidate if any
             res = self.mpc._brake(np.array([0.0, 0.0, 0.0, v_plan]), self._u_prev, None, "no_corridor", t1)
@@ -665,6 +710,7 @@ class CorridorPlanner:
                           "max_slack_m": res.max_slack_m, "kept_frames": sel.kept_frames,
                           "stop_cap_m": sel.stop_cap_m, "own_length_m": sel.own_length_m,
                           "obstacle_stop_m": cands[sel.index].features.get("obstacle_stop_m") if sel.index >= 0 else None,
+                          "crossing_stop_m": crossing, "moving_obstacles": None if moving is None else len(moving),
                           "target_speed": target, "backend": res.backend, "command_planned": cmd,
                           "lane_change_lateral_m": None if self._lane_change is None else
                           float(self._lane_change[1][1]), **res.info})

@@ -4,7 +4,7 @@ Ego frame (ISO 8855: x forward, y left), metres, radians. Paths start at the ego
 heading +x). `path_poses(kind, ...)` gives (K, 3) poses (x, y, yaw) every `step_m` metres;
 `corridor_polygon(poses, half_width)` a tube around them joined with the ego's footprint;
 `future_poses(kind, speed, dt, n)` the poses a vehicle at `speed` reaches every dt (for
-perception.labels.make_label).
+perception.labels.make_label); `vehicle_mask(rig, x, y)` the rig image's pixels of a vehicle box.
 """
 from __future__ import annotations
 
@@ -76,3 +76,22 @@ def future_poses(kind: str, speed: float = 10.0, dt: float = 0.1, n: int = 40, *
     s = np.concatenate([[0.0], np.cumsum(seg)])
     q = speed * dt * np.arange(1, n + 1)
     return np.stack([np.interp(q, s, P[:, 0]), np.interp(q, s, P[:, 1]), np.interp(q, s, np.unwrap(P[:, 2]))], 1)
+
+
+def vehicle_mask(rig, x: float, y: float, yaw: float = 0.0, length: float = 5.0, width: float = 2.0,
+                 height: float = 1.5) -> np.ndarray:
+    """(H, W) bool: the rig image's pixels of a vehicle box standing on the ground rectangle at
+    (x, y, yaw) (ego frame, m, rad; length x width x height m), drawn as the convex hull of its
+    eight projected corners. Every corner must be in front of a camera (ValueError otherwise)."""
+    import cv2
+
+    from perception.geometry import box_corners
+
+    base = box_corners(np.array([[x, y, yaw]]), length, width)[0]
+    pts = np.concatenate([np.c_[base, np.zeros(4)], np.c_[base, np.full(4, height)]])
+    uv, ok = rig.project(pts)
+    if not ok.all():
+        raise ValueError(f"the box at ({x}, {y}) is not in front of the rig's cameras")
+    m = np.zeros((rig.height, rig.width), np.uint8)
+    cv2.fillConvexPoly(m, cv2.convexHull(np.rint(uv).astype(np.int32)), 1)
+    return m.astype(bool)

@@ -1,30 +1,18 @@
 """The obstacle stop line: a corridor ends before the first footprint an obstacle in the image covers."""
-import cv2
 import numpy as np
 import pytest
 
 from corridor_planner import CorridorPlanner
 from corridor_planner.obstacle_stop import ObstacleStopConfig, obstacle_stop_lengths
 from corridor_planner.synthetic import future_poses
+from corridor_planner.synthetic import vehicle_mask as box_mask
 from perception.camera import default_rig
-from perception.geometry import box_corners
 from perception.labels import make_label
 
 
 @pytest.fixture(scope="module")
 def rig():
     return default_rig()
-
-
-def box_mask(rig, x, y, yaw=0.0, length=5.0, width=2.0, height=1.5):
-    """The rig image's pixels of a vehicle box (ground rectangle at (x, y, yaw), ego frame, m)."""
-    base = box_corners(np.array([[x, y, yaw]]), length, width)[0]
-    pts = np.concatenate([np.c_[base, np.zeros(4)], np.c_[base, np.full(4, height)]])
-    uv, ok = rig.project(pts)
-    assert ok.all()
-    m = np.zeros((rig.height, rig.width), np.uint8)
-    cv2.fillConvexPoly(m, cv2.convexHull(np.rint(uv).astype(np.int32)), 1)
-    return m.astype(bool)
 
 
 def straight_contours(rig, k=6):
