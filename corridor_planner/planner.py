@@ -22,6 +22,13 @@ the mask covers (`PlannerConfig.obstacle_stop`; `plan_from_contours(..., obstacl
 mask from anywhere). `Candidate.features["obstacle_stop_m"]` and `Plan.info["obstacle_stop_m"]`
 (the chosen one's) say where; timings["obstacles"] what it cost.
 
+Two options, off by default (measured worse in closed loop; see the README): `PlannerConfig.
+ground_memory` (corridor_planner.ground_memory: the blind-zone fill leaves out ground an earlier
+frame saw outside every corridor; `Plan.info["blind_zone"]`) and `PlannerConfig.obstacle_tracks`
+(corridor_planner.obstacle_tracks: the mask's blobs tracked across calls; in its contexts the
+chosen corridor stops before the predicted path of moving ones; `Plan.info["crossing_stop_m"]`,
+`Plan.info["moving_obstacles"]`). Both need odometry (`ego_motion`, or the previous plan followed).
+
 A planner object keeps what must last across frames: the loaded model, the mode selector's
 hysteresis and kept corridor, the MPC's warm start, the last applied control and the progress of a
 lane change (`PlannerConfig.lane_change_done_m`: a change_lane_* command is one lane change, then
