@@ -23,15 +23,14 @@ Ground no frame has seen stays unknown and is filled as before. Frames are ISO 8
 from __future__ import annotations
 
 import functools
-import math
 from dataclasses import asdict, dataclass
 
 import numpy as np
 import shapely
-from shapely import affinity
 from shapely.geometry import Polygon, box
 
 from perception.camera import CameraRig
+from perception.geometry import world_to_ego
 
 from .backproject import visible_ground
 
@@ -56,11 +55,10 @@ class GroundMemoryConfig:
 
 def move_to_current_frame(geom, motion) -> shapely.Geometry:
     """Geometry in the previous call's ego frame -> the current ego frame. motion: (dx, dy, dyaw),
-    the current pose (m, m, rad) in the previous frame: p_now = R(-dyaw) (p_prev - (dx, dy))."""
-    dx, dy, dh = (float(v) for v in motion)
-    c, s = math.cos(dh), math.sin(dh)
-    # affine_transform's [a, b, d, e, xoff, yoff]: x' = a x + b y + xoff, y' = d x + e y + yoff
-    return affinity.affine_transform(geom, [c, s, -s, c, -(c * dx + s * dy), s * dx - c * dy])
+    the current pose (m, m, rad) in the previous frame, so this is perception.geometry.world_to_ego
+    with the previous frame as the world."""
+    pose = np.asarray(motion, dtype=np.float64)
+    return shapely.transform(geom, lambda xy: world_to_ego(xy, pose))
 
 
 @functools.lru_cache(maxsize=16)

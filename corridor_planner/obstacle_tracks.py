@@ -30,13 +30,13 @@ stitched rig image's (H, W) bool.
 """
 from __future__ import annotations
 
-import math
 from dataclasses import asdict, dataclass, field
 
 import cv2
 import numpy as np
 
 from perception.camera import CameraRig
+from perception.geometry import world_to_ego
 
 __all__ = ["ObstacleTrackConfig", "ObstacleTracker", "Track", "detect_obstacles", "crossing_stop_lengths"]
 
@@ -111,14 +111,6 @@ def detect_obstacles(mask: np.ndarray, rig: CameraRig, cfg: ObstacleTrackConfig 
     return np.array(out).reshape(-1, 2)
 
 
-def _move(points: np.ndarray, motion) -> np.ndarray:
-    """(P, 2) points in the previous call's ego frame -> the current one; motion (dx, dy, dyaw)."""
-    dx, dy, dh = (float(v) for v in motion)
-    c, s = math.cos(dh), math.sin(dh)
-    d = np.asarray(points, float) - (dx, dy)
-    return np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]], 1)
-
-
 class ObstacleTracker:
     """Tracks of the obstacle mask's blobs across planning calls (see the module docstring)."""
 
@@ -139,8 +131,8 @@ class ObstacleTracker:
         if motion is None:
             self.tracks = []
         self.time += float(elapsed_s)
-        for tr in self.tracks:
-            tr.points = list(_move(np.array(tr.points), motion))
+        for tr in self.tracks:  # the previous call's ego frame -> this one (motion: the pose in it)
+            tr.points = list(world_to_ego(np.array(tr.points), motion))
         det = np.asarray(detections, float).reshape(-1, 2)
         pred = np.array([tr.position + (0.0 if tr.velocity is None else tr.velocity * elapsed_s)
                          for tr in self.tracks]).reshape(-1, 2)

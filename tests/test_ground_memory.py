@@ -4,8 +4,7 @@ import math
 import numpy as np
 import pytest
 import shapely
-from shapely import affinity
-from shapely.geometry import Point, box
+from shapely.geometry import box
 
 from corridor_planner.backproject import BackprojectConfig, add_blind_zone, backproject_contour
 from corridor_planner.corridor import build_corridor
@@ -13,7 +12,7 @@ from corridor_planner.ground_memory import GroundMemory, GroundMemoryConfig, mov
 from corridor_planner.planner import CorridorPlanner, PlannerConfig
 from corridor_planner.synthetic import path_poses
 from perception.camera import default_rig
-from perception.geometry import box_corners
+from perception.geometry import box_corners, relative_poses, world_to_ego
 from perception.labels import make_label
 
 
@@ -22,32 +21,15 @@ def rig():
     return default_rig()
 
 
-def _in_frame(points_world, pose):
-    """World points (P, 2) -> the ego frame of `pose` (x, y, yaw)."""
-    c, s = math.cos(pose[2]), math.sin(pose[2])
-    d = np.asarray(points_world, float) - pose[:2]
-    return np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]], 1)
-
-
-def _poses_in_frame(poses_world, pose):
-    xy = _in_frame(poses_world[:, :2], pose)
-    return np.concatenate([xy, (poses_world[:, 2:3] - pose[2])], 1)
-
-
-def _geom_in_frame(geom, pose):
-    c, s = math.cos(pose[2]), math.sin(pose[2])
-    return affinity.affine_transform(geom, [c, s, -s, c, -(c * pose[0] + s * pose[1]), s * pose[0] - c * pose[1]])
-
-
 def test_move_to_current_frame_is_the_pose_change():
     rng = np.random.default_rng(3)
     for _ in range(20):
         a = rng.uniform([-20, -20, -math.pi], [20, 20, math.pi])
         b = rng.uniform([-20, -20, -math.pi], [20, 20, math.pi])
         pts = rng.uniform(-30, 30, (7, 2))
-        motion = _poses_in_frame(b[None], a)[0]  # pose b in the frame of pose a
-        moved = move_to_current_frame(shapely.multipoints(_in_frame(pts, a)), motion)
-        np.testing.assert_allclose(shapely.get_coordinates(moved), _in_frame(pts, b), atol=1e-9)
+        motion = relative_poses(b[None], a)[0]  # pose b in the frame of pose a
+        moved = move_to_current_frame(shapely.multipoints(world_to_ego(pts, a)), motion)
+        np.testing.assert_allclose(shapely.get_coordinates(moved), world_to_ego(pts, b), atol=1e-9)
 
 
 def test_seen_ground_outside_every_corridor_is_blocked_and_unseen_ground_unknown(rig):
@@ -108,13 +90,13 @@ def _drive_right_turn(rig, memory: bool):
     for k in range(0, 560, 24):
         pose = P[k]
         if prev is not None:
-            mem.move(_poses_in_frame(P[k:k + 1], prev)[0])
-        fut = _poses_in_frame(P[k + 1:k + 801:10], pose)
+            mem.move(relative_poses(P[k:k + 1], prev)[0])
+        fut = relative_poses(P[k + 1:k + 801:10], pose)
         lab = make_label(rig, fut, np.zeros((0, 4, 2)), np.zeros((rig.height, rig.width), bool), 0.1)
         g = backproject_contour(rig, lab.contour, BackprojectConfig(), mem.near_ego() if memory else None)
         assert g.ok
         near = box(-3.0, -8.0, 4.0, 8.0)
-        off = g.polygon.intersection(near).difference(_geom_in_frame(swept, pose)).area
+        off = g.polygon.intersection(near).difference(move_to_current_frame(swept, pose)).area
         rows.append((-math.degrees(pose[2]), off, g.blind_zone, build_corridor(g.polygon).ok))
         mem.update(rig, [g.visible])
         prev = pose
