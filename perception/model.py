@@ -4,7 +4,9 @@
   coarser map at stride 16 whose cells become global image tokens.
 - Each contour point samples the stride-8 features bilinearly at its position
   (F.grid_sample, align_corners=False: DESIGN.md's normalized convention), adds a Fourier
-  embedding of its position and a learned index embedding.
+  embedding of its position and a learned index embedding. `ModelConfig.point_strides` may add
+  the encoder's finer maps (stride 4, 2): each is sampled the same way and added through its own
+  projection, zero-initialised, so a model extended from a stride-8 checkpoint starts where it was.
 - A sinusoidal timestep token and an optional command token (the paper's class token; index 6 =
   "no command", used for command dropout) join the point tokens in a stack of transformer blocks
   (self-attention over points + tokens, cross-attention to the global image tokens, MLP).
@@ -41,6 +43,19 @@ class ModelConfig:
     image_mean: tuple[float, float, float] = (0.45, 0.45, 0.45)
     image_std: tuple[float, float, float] = (0.25, 0.25, 0.25)
     use_global_tokens: bool = True
+    # the feature maps each contour point samples: 8 always, optionally the finer 4 and 2
+    point_strides: tuple[int, ...] = (8,)
+
+    def __post_init__(self):
+        ps = tuple(int(v) for v in self.point_strides)
+        if 8 not in ps or len(set(ps)) != len(ps) or not set(ps) <= {2, 4, 8}:
+            raise ValueError(f"point_strides must hold 8 and may add 4 and 2, without repeats; got {self.point_strides!r}")
+        object.__setattr__(self, "point_strides", ps)
+
+    @property
+    def fine_strides(self) -> tuple[int, ...]:
+        """The point strides other than 8, in the configured order."""
+        return tuple(v for v in self.point_strides if v != 8)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -48,7 +63,7 @@ class ModelConfig:
     @classmethod
     def from_dict(cls, d: dict) -> "ModelConfig":
         d = dict(d)
-        for k in ("enc_channels", "image_mean", "image_std"):
+        for k in ("enc_channels", "image_mean", "image_std", "point_strides"):
             if k in d:
                 d[k] = tuple(d[k])
         return cls(**d)
@@ -103,10 +118,18 @@ class ImageEncoder(nn.Module):
         self.s8 = nn.Sequential(_conv_bn(c2, c3, 2), _ResBlock(c3), _ResBlock(c3))
         self.s16 = nn.Sequential(_conv_bn(c3, c4, 2), _ResBlock(c4))
         self.out_channels = (c3, c4)
+        self.channels = {2: c1, 4: c2, 8: c3, 16: c4}
 
     def forward(self, x):
         f8 = self.s8(self.s4(self.s2(x)))
         return f8, self.s16(f8)
+
+    def maps(self, x) -> dict[int, torch.Tensor]:
+        """(B, 3, H, W) -> {stride: map} for strides 2, 4, 8 and 16 (one pass)."""
+        f2 = self.s2(x)
+        f4 = self.s4(f2)
+        f8 = self.s8(f4)
+        return {2: f2, 4: f4, 8: f8, 16: self.s16(f8)}
 
 
 def fuse_batchnorm(module: nn.Module) -> nn.Module:
@@ -204,6 +227,7 @@ class ImageContext:
     f8: torch.Tensor  # (B, C8, h, w)
     kv: list  # per block: (k, v) each (B, heads, L_img, d_head), or None
     per_image: int = 1  # samples per image: sample i belongs to image i // per_image (`repeat`)
+    fine: tuple = ()  # the finer maps of ModelConfig.fine_strides, each (B, C_s, H/s, W/s)
 
 
 class ContourDiff(nn.Module):
@@ -214,6 +238,10 @@ class ContourDiff(nn.Module):
         c8, c16 = self.encoder.out_channels
         d = c.d_model
         self.point_feat = nn.Linear(c8, d)
+        self.point_feat_fine = nn.ModuleList(nn.Linear(self.encoder.channels[st], d) for st in c.fine_strides)
+        for lin in self.point_feat_fine:
+            nn.init.zeros_(lin.weight)
+            nn.init.zeros_(lin.bias)
         self.pos = FourierEmbedding(c.fourier_freqs, d)
         self.index = nn.Parameter(torch.randn(c.n_points, d) * 0.02)
         self.time_mlp = nn.Sequential(nn.Linear(d, d), nn.SiLU(), nn.Linear(d, d))
@@ -235,7 +263,12 @@ class ContourDiff(nn.Module):
         if images.dtype == torch.uint8:
             images = images.permute(0, 3, 1, 2).float() / 255.0
         x = (images - self.img_mean) / self.img_std
-        f8, f16 = self.encoder(x)
+        if self.config.fine_strides:
+            maps = self.encoder.maps(x)
+            f8, f16 = maps[8], maps[16]
+            fine = tuple(maps[st] for st in self.config.fine_strides)
+        else:
+            (f8, f16), fine = self.encoder(x), ()
         kv = [None] * len(self.blocks)
         if self.config.use_global_tokens:
             B, C, h, w = f16.shape
@@ -244,7 +277,7 @@ class ContourDiff(nn.Module):
             grid = torch.stack(torch.meshgrid(xs, ys, indexing="xy"), -1).reshape(1, h * w, 2)
             tok = self.img_proj(f16.flatten(2).transpose(1, 2)) + self.img_pos(grid)
             kv = [b.precompute(tok) for b in self.blocks]
-        return ImageContext(f8, kv)
+        return ImageContext(f8, kv, 1, fine)
 
     @staticmethod
     def select(ctx: ImageContext, index: torch.Tensor) -> ImageContext:
@@ -253,7 +286,7 @@ class ContourDiff(nn.Module):
         if ctx.per_image != 1:
             raise ValueError("select() takes a per-image context (straight from encode)")
         kv = [None if p is None else (p[0][index], p[1][index]) for p in ctx.kv]
-        return ImageContext(ctx.f8[index], kv)
+        return ImageContext(ctx.f8[index], kv, 1, tuple(f[index] for f in ctx.fine))
 
     @staticmethod
     def repeat(ctx: ImageContext, k: int) -> ImageContext:
@@ -261,7 +294,7 @@ class ContourDiff(nn.Module):
         the image features: denoise() samples and attends per image."""
         if ctx.per_image != 1:
             raise ValueError("repeat() takes a per-image context (straight from encode)")
-        return ImageContext(ctx.f8, ctx.kv, int(k))
+        return ImageContext(ctx.f8, ctx.kv, int(k), ctx.fine)
 
     def denoise(self, x: torch.Tensor, t: torch.Tensor, ctx: ImageContext, command: torch.Tensor | None = None):
         """x: (S, N, 2) noisy contours in model (normalized) space; t: (S,) timestep indices;
@@ -277,6 +310,9 @@ class ContourDiff(nn.Module):
         feat = feat.permute(0, 2, 3, 1).reshape(S, N, -1)  # (S, N, C8)
         temb = self.time_mlp(sinusoidal(t, self.config.d_model))
         h = self.point_feat(feat) + self.pos(pts) + self.index[None] + temb[:, None]
+        for fmap, lin in zip(ctx.fine, self.point_feat_fine):
+            ff = F.grid_sample(fmap, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+            h = h + lin(ff.permute(0, 2, 3, 1).reshape(S, N, -1))
         if command is None:
             command = torch.full((S,), NULL_COMMAND, dtype=torch.long, device=x.device)
         toks = torch.stack([temb, self.cmd(command)], 1)

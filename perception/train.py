@@ -285,11 +285,24 @@ def validate(method: _Method, model: torch.nn.Module, val: dict, rig_dict: dict)
 
 def init_weights(model: torch.nn.Module, cfg: TrainConfig) -> None:
     """Load cfg.init_from's weights into `model` (same architecture; strict), converting the output
-    head from x0 to v prediction where the two checkpoints differ that way."""
+    head from x0 to v prediction where the two checkpoints differ that way. A ContourDiff run may
+    add point strides (`ModelConfig.point_strides`) to the checkpoint's: the new projections keep
+    their zero initialisation, so the run starts with the checkpoint's outputs."""
     weights, config, _ = load_checkpoint(cfg.init_from)
     if config.get("method", "contourdiff") != cfg.method:
         raise ValueError(f"{cfg.init_from} holds a {config.get('method')!r} model, not {cfg.method}")
-    if config.get("model") != json.loads(json.dumps(model.config.to_dict())):
+    mine = json.loads(json.dumps(model.config.to_dict()))
+    theirs = config.get("model")
+    extended = False
+    if cfg.method == "contourdiff" and theirs is not None:
+        theirs = json.loads(json.dumps(ModelConfig.from_dict(theirs).to_dict()))  # older files: defaults
+        ps_mine, ps_theirs = tuple(mine.pop("point_strides")), tuple(theirs.pop("point_strides"))
+        if ps_mine != ps_theirs:
+            if not set(ps_theirs) < set(ps_mine) or ps_mine[:len(ps_theirs)] != ps_theirs:
+                raise ValueError(f"{cfg.init_from} samples point strides {list(ps_theirs)}; this run's "
+                                 f"{list(ps_mine)} may only append strides to them")
+            extended = True
+    if theirs != mine:
         raise ValueError(f"{cfg.init_from} has another model configuration than this run")
     src = config.get("scheduler", {}).get("prediction_type")
     dst = cfg.scheduler.prediction_type
@@ -299,6 +312,15 @@ def init_weights(model: torch.nn.Module, cfg: TrainConfig) -> None:
         weights = dict(weights)
         for k in ("head.weight", "head.bias"):
             weights[k] = -weights[k]
+    if extended:
+        have = model.state_dict()
+        n_old = len(ModelConfig.from_dict(config["model"]).fine_strides)
+        new = {k for k in have if k.startswith("point_feat_fine.") and int(k.split(".")[1]) >= n_old}
+        missing = set(have) - set(weights)
+        if missing != new or set(weights) - set(have):
+            raise ValueError(f"{cfg.init_from}: unexpected weights for a point-stride extension "
+                             f"(missing {sorted(missing - new)}, extra {sorted(set(weights) - set(have))})")
+        weights = {**{k: have[k] for k in new}, **weights}
     model.load_state_dict(weights)
 
 
@@ -439,6 +461,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--init-from", default=None, help="start from this checkpoint folder's weights (a fine-tune)")
     ap.add_argument("--final-timestep", type=int, default=0,
                     help="DDIM's last timestep for validation and the checkpoint's sampler (v-prediction: > 0)")
+    ap.add_argument("--point-strides", type=int, nargs="+", default=list(ModelConfig.point_strides),
+                    help="ContourDiff: the feature maps each contour point samples (8, optionally 4 and 2; "
+                         "--init-from may append strides to its checkpoint's)")
     ap.add_argument("--lane-change-tokens", choices=("episode", "label"), default=TrainConfig.lane_change_tokens,
                     help="command token of lane-change episodes' frames: the episode's, or the lane change "
                          "only where the label shows it (else follow_lane)")
@@ -446,10 +471,15 @@ def main(argv: list[str] | None = None) -> int:
                     help="draw frames so that every command is equally likely (may change on resume)")
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
+    try:
+        model_cfg = ModelConfig(point_strides=tuple(args.point_strides))
+    except ValueError as e:
+        ap.error(str(e))
     cfg = TrainConfig(balance_commands=args.balance_commands, method=args.method, iters=args.iters, batch=args.batch, lr=args.lr, seed=args.seed,
                       val_interval=args.val_interval, threads=args.threads,
                       lane_change_tokens=args.lane_change_tokens, init_from=args.init_from,
                       final_timestep=args.final_timestep,
+                      model=model_cfg,
                       scheduler=SchedulerConfig(prediction_type=args.prediction_type))
     try:
         ck = train(args.data, args.out, cfg, progress=not args.quiet)

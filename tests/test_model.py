@@ -151,3 +151,51 @@ def test_classifier_free_guidance_weights():
     assert not np.allclose(guided, plain, atol=1e-4)
     pol.sampling = replace(pol.sampling, command_scale=1.0)
     assert np.allclose(pol.predict(img, "turn_left", k=3, seed=5), plain)
+
+
+def test_fine_point_strides_sample_their_own_maps():
+    """point_strides=(8, 4, 2): the context carries the stride-4 and stride-2 maps (the encoder's
+    own, one pass), each point samples them at its position, and their projections start at zero."""
+    cfg = ModelConfig(d_model=32, n_heads=2, n_layers=2, enc_channels=(8, 16, 16, 16), point_strides=(8, 4, 2))
+    m = _model(cfg=cfg)
+    img = torch.randint(0, 255, (1, 96, 384, 3), dtype=torch.uint8)
+    with torch.no_grad():
+        ctx = m.encode(img)
+        x = (img.permute(0, 3, 1, 2).float() / 255.0 - m.img_mean) / m.img_std
+        f2 = m.encoder.s2(x)
+        f4 = m.encoder.s4(f2)
+    assert [tuple(f.shape[-2:]) for f in ctx.fine] == [(24, 96), (48, 192)]
+    assert torch.allclose(ctx.fine[0], f4, atol=1e-6) and torch.allclose(ctx.fine[1], f2, atol=1e-6)
+    assert all(float(p.detach().abs().sum()) == 0.0 for p in m.point_feat_fine.parameters())
+    # with the projections at zero the output is the stride-8 model's; a weight on the stride-4 map
+    # moves it, and only through that map
+    base = _model(cfg=SMALL)
+    base.load_state_dict({k: v for k, v in m.state_dict().items() if not k.startswith("point_feat_fine.")})
+    xt, t = torch.randn(3, 50, 2), torch.full((3,), 7)
+    with torch.no_grad():
+        out = m.denoise(xt, t, m.repeat(ctx, 3))
+        ref = base.denoise(xt, t, base.repeat(base.encode(img), 3))
+        assert torch.allclose(out, ref, atol=1e-6)
+        torch.nn.init.normal_(m.point_feat_fine[0].weight, std=0.5)
+        moved = m.denoise(xt, t, m.repeat(ctx, 3))
+        sel = m.denoise(xt, t, m.select(ctx, torch.tensor([0, 0, 0])))
+    assert float((moved - out).abs().max()) > 1e-3
+    assert torch.allclose(sel, moved, atol=1e-5)  # select() carries the fine maps as repeat() does
+    # a point at a stride-4 cell centre samples exactly that cell
+    i, j = 13, 70
+    u, v = (j + 0.5) / 96 * 2 - 1, (i + 0.5) / 24 * 2 - 1
+    s = torch.nn.functional.grid_sample(ctx.fine[0], torch.tensor([[[[u, v]]]]), align_corners=False)
+    assert torch.allclose(s[0, :, 0, 0], ctx.fine[0][0, :, i, j], atol=1e-6)
+
+
+@pytest.mark.parametrize("strides", [(4,), (8, 8), (8, 16), (4, 8, 8)])
+def test_bad_point_strides_are_refused(strides):
+    with pytest.raises(ValueError, match="point_strides"):
+        ModelConfig(point_strides=strides)
+
+
+def test_model_config_from_an_older_file_samples_stride_8_only():
+    d = ModelConfig().to_dict()
+    d.pop("point_strides")
+    assert ModelConfig.from_dict(d).point_strides == (8,)
+    assert ModelConfig.from_dict(json.loads(json.dumps(ModelConfig(point_strides=(8, 4)).to_dict()))).point_strides == (8, 4)

@@ -147,3 +147,32 @@ def test_fine_tune_from_an_x0_checkpoint_to_v_prediction_starts_where_it_was(tin
     assert cv["train"]["init_from"] == str(src)
     with pytest.raises(ValueError, match="cannot start"):
         init_weights(ContourDiff(TINY), replace(cfg_v, scheduler=SchedulerConfig(prediction_type="epsilon")))
+
+
+def test_fine_tune_adding_a_stride_4_map_starts_where_it_was(tiny_dataset, tmp_path):
+    """--init-from a stride-8 checkpoint into a run with point_strides (8, 4): every weight is the
+    checkpoint's, the new projection is zero (so the outputs are the checkpoint's), and it trains."""
+    from dataclasses import replace
+
+    from perception.model import ContourDiff
+    from perception.train import init_weights
+
+    src = train(str(tiny_dataset), str(tmp_path / "s8"), _cfg(iters=3), progress=False)
+    w, _, _ = load_checkpoint(src)
+    fine = replace(TINY, point_strides=(8, 4))
+    cfg = replace(_cfg(iters=3), init_from=str(src), model=fine)
+    m8, m84 = ContourDiff(TINY).eval(), ContourDiff(fine).eval()
+    m8.load_state_dict(w)
+    init_weights(m84, cfg)
+    g = torch.Generator().manual_seed(0)
+    img = (torch.rand(2, 64, 128, 3, generator=g) * 255).to(torch.uint8)
+    x, t = torch.randn(2, 50, 2, generator=g), torch.tensor([3, 30])
+    with torch.no_grad():
+        assert torch.equal(m8.denoise(x, t, m8.encode(img)), m84.denoise(x, t, m84.encode(img)))
+    ck = train(str(tiny_dataset), str(tmp_path / "s84"), cfg, progress=False)
+    w84, c84, _ = load_checkpoint(ck)
+    assert c84["model"]["point_strides"] == [8, 4]
+    assert float(w84["point_feat_fine.0.weight"].abs().sum()) > 0.0  # it learned to use the map
+    # the other way round (dropping a stride) is refused
+    with pytest.raises(ValueError, match="may only append"):
+        init_weights(ContourDiff(TINY), replace(_cfg(), init_from=str(ck)))
