@@ -142,3 +142,22 @@ def test_rig_backproject_is_bit_identical_to_the_cameras_numpy_maths(rig):
             assert np.array_equal(got, ref, equal_nan=True)
             n_valid, n_invalid = n_valid + int(ok_ref.sum()), n_invalid + int((~ok_ref).sum())
     assert n_valid > 1000 and n_invalid > 1000  # ground hits, and rays above the horizon or beyond range
+
+
+def _unseen_wedge_deg(rig, r, centre_deg):
+    b = np.radians(np.linspace(centre_deg - 1.0, centre_deg + 1.0, 20001))
+    _, ok = rig.project(np.stack([r * np.cos(b), r * np.sin(b)], 1))
+    return (~ok).sum() * 2.0 / 20000
+
+
+def test_pitched_cameras_overlap_near_and_leave_a_sub_pixel_wedge_far():
+    """The default rig's cameras are pitched 8 deg down, so neighbours' side edges are tilted planes:
+    on the ground their images overlap at the +-30 deg seams up to ~25 m, and beyond that a thin
+    wedge is in neither image (the README's figures)."""
+    rig = default_rig()
+    for seam in (30.0, -30.0):
+        for r in (10.0, 20.0, 25.0):
+            assert _unseen_wedge_deg(rig, r, seam) == 0.0
+        w = [_unseen_wedge_deg(rig, r, seam) for r in (30.0, 40.0, 50.0)]
+        assert np.allclose(w, [0.0045, 0.124, 0.196], atol=0.002), w
+        assert np.radians(w[-1]) * 50.0 < 0.2  # under 0.2 m at 50 m
