@@ -236,12 +236,14 @@ def _march_centre_line_python(a: np.ndarray, b: np.ndarray, start=(0.0, 0.0, 0.0
                       step_far_m: float = 2.0, far_from_m: float = 15.0, max_length_m: float = 120.0,
                       max_half_width_m: float = 25.0, end_width_m: float = 0.6,
                       kappa_max: float = KAPPA_MAX) -> tuple[np.ndarray | None, float]:
-    """The Python march that perception.manoeuvre.march_centre_line compiled (the reference)."""
+    """The Python march that perception.manoeuvre.march_centre_line compiled (the reference).
+    Scalar sin / cos / atan2 are the C library's (math), as in the compiled loop: NumPy's own
+    AVX-512 versions of them differ from it by an ulp on CPUs that have AVX-512."""
     p = np.array(start[:2], dtype=np.float64)
     h = float(start[2])
     W = max_half_width_m
     cast = Caster(a, b)
-    if not cast(p, np.array([-np.sin(h), np.cos(h)]), W)[2]:
+    if not cast(p, np.array([-math.sin(h), math.cos(h)]), W)[2]:
         return None, h
     pts = [p.copy()]
     s = 0.0
@@ -249,7 +251,7 @@ def _march_centre_line_python(a: np.ndarray, b: np.ndarray, start=(0.0, 0.0, 0.0
     while s < max_length_m:
         step = step_m if s < far_from_m else step_far_m
         max_dh = kappa_max * step * 1.5
-        dirv = np.array([np.cos(h), np.sin(h)])
+        dirv = np.array([math.cos(h), math.sin(h)])
         n = np.array([-dirv[1], dirv[0]])
         q = p + step * dirv
         tm, tp, inside = cast(q, n, W)
@@ -258,13 +260,13 @@ def _march_centre_line_python(a: np.ndarray, b: np.ndarray, start=(0.0, 0.0, 0.0
             end_extra = float(min(tf, step))
             break
         mid = q + 0.5 * (tm + tp) * n
-        hn = float(np.arctan2(mid[1] - p[1], mid[0] - p[0]))
+        hn = math.atan2(mid[1] - p[1], mid[0] - p[0])
         dh = (hn - h + np.pi) % (2 * np.pi) - np.pi
         if abs(dh) <= max_dh:
             h, p = hn, mid
         else:
             h = h + float(np.clip(dh, -max_dh, max_dh))
-            p = p + step * np.array([np.cos(h), np.sin(h)])
+            p = p + step * np.array([math.cos(h), math.sin(h)])
         s += float(np.linalg.norm(pts[-1] - p))
         pts.append(p.copy())
     pts_a = np.asarray(pts)
