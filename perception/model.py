@@ -121,8 +121,8 @@ class ImageEncoder(nn.Module):
         self.channels = {2: c1, 4: c2, 8: c3, 16: c4}
 
     def forward(self, x):
-        f8 = self.s8(self.s4(self.s2(x)))
-        return f8, self.s16(f8)
+        m = self.maps(x)
+        return m[8], m[16]
 
     def maps(self, x) -> dict[int, torch.Tensor]:
         """(B, 3, H, W) -> {stride: map} for strides 2, 4, 8 and 16 (one pass)."""
@@ -263,12 +263,9 @@ class ContourDiff(nn.Module):
         if images.dtype == torch.uint8:
             images = images.permute(0, 3, 1, 2).float() / 255.0
         x = (images - self.img_mean) / self.img_std
-        if self.config.fine_strides:
-            maps = self.encoder.maps(x)
-            f8, f16 = maps[8], maps[16]
-            fine = tuple(maps[st] for st in self.config.fine_strides)
-        else:
-            (f8, f16), fine = self.encoder(x), ()
+        maps = self.encoder.maps(x)
+        f8, f16 = maps[8], maps[16]
+        fine = tuple(maps[st] for st in self.config.fine_strides)
         kv = [None] * len(self.blocks)
         if self.config.use_global_tokens:
             B, C, h, w = f16.shape
