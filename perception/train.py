@@ -362,6 +362,8 @@ def train(data_dir, run_dir: str, cfg: TrainConfig, progress: bool = True, stop_
         # may change on resume (as may the data): a fine-tune may relabel the lane-change tokens
         free = ("iters", "threads", "lane_change_tokens", "balance_commands")
         same = {k: v for k, v in meta["config"].items() if k not in free}
+        if isinstance(same.get("model"), dict):  # a run saved before a model field existed: its default
+            same["model"] = json.loads(json.dumps(ModelConfig.from_dict(same["model"]).to_dict()))
         if same != {k: v for k, v in json.loads(json.dumps(cfg.to_dict())).items() if k not in free}:
             raise ValueError(f"{run} holds a run with another configuration (only --iters, --threads, "
                              f"--lane-change-tokens, --balance-commands and the data may change on resume); use another --out")

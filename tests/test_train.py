@@ -176,3 +176,18 @@ def test_fine_tune_adding_a_stride_4_map_starts_where_it_was(tiny_dataset, tmp_p
     # the other way round (dropping a stride) is refused
     with pytest.raises(ValueError, match="may only append"):
         init_weights(ContourDiff(TINY), replace(_cfg(), init_from=str(ck)))
+
+
+def test_a_run_saved_before_point_strides_existed_resumes(tiny_dataset, tmp_path):
+    """state.json of an older run has no model.point_strides: it resumes as the default (8,), and
+    to the same weights as a run never interrupted."""
+    straight = train(str(tiny_dataset), str(tmp_path / "a"), _cfg(), progress=False)
+    train(str(tiny_dataset), str(tmp_path / "b"), _cfg(), progress=False, stop_at=2)
+    sj = tmp_path / "b" / "state.json"
+    meta = json.loads(sj.read_text())
+    del meta["config"]["model"]["point_strides"]
+    sj.write_text(json.dumps(meta))
+    resumed = train(str(tiny_dataset), str(tmp_path / "b"), _cfg(), progress=False)
+    wa, _, _ = load_checkpoint(straight)
+    wb, _, _ = load_checkpoint(resumed)
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)
