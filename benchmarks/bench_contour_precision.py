@@ -35,6 +35,7 @@ sys.path.insert(0, str(ROOT))
 
 from perception.commands import COMMANDS  # noqa: E402
 from perception.data import CorridorDataset, atomic_write_bytes  # noqa: E402
+from perception.diffusion import DDIMScheduler, SchedulerConfig  # noqa: E402
 from perception.evaluate import pick_frames  # noqa: E402
 from perception.manoeuvre import classify_contour, family_of, ground_polygon  # noqa: E402
 from perception.metrics import contours_to_masks, image_metrics  # noqa: E402
@@ -44,9 +45,12 @@ NOISE_TIMESTEPS = (0, 10, 25, 49)
 
 
 def parse_schedule(text: str) -> list[int]:
-    ts = [int(v) for v in text.replace(" ", "").split(",") if v]
-    if not ts or any(b >= a for a, b in zip(ts, ts[1:])) or ts[-1] < 0:
-        raise argparse.ArgumentTypeError(f"a schedule is strictly decreasing timesteps >= 0, like 49,0; got {text!r}")
+    """"49,10,0" -> [49, 10, 0], checked by the scheduler's own rule (DDIMScheduler.set_timesteps)."""
+    try:
+        ts = [int(v) for v in text.replace(" ", "").split(",") if v]
+        DDIMScheduler(SchedulerConfig()).set_timesteps(timesteps=ts)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(f"{text!r}: {e}") from None
     return ts
 
 
@@ -81,23 +85,17 @@ def x0_precision(policy: ContourDiffPolicy, ds: CorridorDataset, frames: list[in
 def sampled_precision(policy: ContourDiffPolicy, ds: CorridorDataset, frames: list[int], schedule: list[int],
                       k: int) -> dict:
     """The DDIM sampler over `schedule`: base / class-conditioned IoU and the command accuracy."""
-    sch = policy.ddim
-    keep = sch.set_timesteps
-    sch.set_timesteps = lambda n, final_timestep=0: setattr(sch, "timesteps", torch.tensor(schedule))
-    try:
-        base, cond, hits, total = [], [], 0, 0
-        for n, i in enumerate(frames):
-            d = ds[i]
-            cmd = COMMANDS[d["command"]]
-            fam = family_of(cmd)
-            base.append(_iou(policy.predict(d["image"][None], None, k=k, seed=n)[0], d))
-            cs = policy.predict(d["image"][None], cmd, k=k, seed=n)[0]
-            cond.append(_iou(cs, d))
-            if classify_contour(d["contour"], policy.rig, fam).command == cmd:
-                hits += sum(classify_contour(c, policy.rig, fam).command == cmd for c in cs)
-                total += k
-    finally:
-        sch.set_timesteps = keep
+    base, cond, hits, total = [], [], 0, 0
+    for n, i in enumerate(frames):
+        d = ds[i]
+        cmd = COMMANDS[d["command"]]
+        fam = family_of(cmd)
+        base.append(_iou(policy.predict(d["image"][None], None, k=k, seed=n, timesteps=schedule)[0], d))
+        cs = policy.predict(d["image"][None], cmd, k=k, seed=n, timesteps=schedule)[0]
+        cond.append(_iou(cs, d))
+        if classify_contour(d["contour"], policy.rig, fam).command == cmd:
+            hits += sum(classify_contour(c, policy.rig, fam).command == cmd for c in cs)
+            total += k
     return {"base": float(np.mean(base)), "class_conditioned": float(np.mean(cond)),
             "command_accuracy": hits / total if total else float("nan"), "command_frames": total // k}
 

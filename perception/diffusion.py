@@ -141,11 +141,23 @@ class DDIMScheduler(_Base):
     """Deterministic DDIM (eta = 0) over a few evenly spaced steps; the last step goes to alpha_bar = 1,
     so an oracle denoiser returns x0 exactly."""
 
-    def set_timesteps(self, num_inference_steps: int, final_timestep: int = 0) -> None:
+    def set_timesteps(self, num_inference_steps: int | None = None, final_timestep: int = 0,
+                      timesteps: list[int] | None = None) -> None:
         """num_inference_steps evenly spaced from T-1 down to final_timestep (the last model call;
         its x0 is the sample). final_timestep > 0 suits v-prediction, whose output at t = 0 is
-        almost its input."""
+        almost its input. Or, as in diffusers, an explicit `timesteps` list (strictly decreasing,
+        in 0..T-1) instead of the count."""
         T = self.num_train_timesteps
+        if timesteps is not None:
+            if num_inference_steps is not None:
+                raise ValueError("give num_inference_steps or timesteps, not both")
+            ts = [int(v) for v in timesteps]
+            if not ts or any(b >= a for a, b in zip(ts, ts[1:])) or ts[-1] < 0 or ts[0] > T - 1:
+                raise ValueError(f"timesteps must be strictly decreasing in 0..{T - 1}, got {list(timesteps)}")
+            self.timesteps = torch.tensor(ts, dtype=torch.long)
+            return
+        if num_inference_steps is None:
+            raise ValueError("give num_inference_steps or timesteps")
         if not 1 <= num_inference_steps <= T:
             raise ValueError(f"num_inference_steps must be in 1..{T}, got {num_inference_steps}")
         if not 0 <= final_timestep <= T - 1:

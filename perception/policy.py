@@ -144,14 +144,19 @@ class ContourDiffPolicy:
     @torch.inference_mode()
     def predict(self, images, command=None, k: int | None = None, sampler: str | None = None,
                 steps: int | None = None, obstacle_masks=None, templates=None, seed: int = 0,
-                return_trajectory: bool = False, return_obstacles: bool = False):
+                return_trajectory: bool = False, return_obstacles: bool = False,
+                timesteps: list[int] | None = None):
         """images: (B, H, W, 3) uint8 RGB (or one (H, W, 3)) -> contours (B, K, N, 2) float32 numpy,
         image-normalized coordinates; with return_obstacles, (contours, obstacle probabilities
         (B, H, W) float32), and with return_trajectory the trajectory last. obstacle_masks: (B, H, W)
-        bool, or "predicted" (the obstacle head's). See the module docstring for the options."""
+        bool, or "predicted" (the obstacle head's). timesteps: an explicit DDIM
+        schedule (strictly decreasing, e.g. [49, 10, 0]) instead of `steps` / the final timestep
+        (DDIM from noise only). See the module docstring for the options."""
         s = self.sampling
         k = k or s.k
         sampler = sampler or s.sampler
+        if timesteps is not None and (sampler != "ddim" or (templates is not None and templates is not False)):
+            raise ValueError("timesteps sets a DDIM schedule from noise; not with the DDPM sampler or templates")
         if sampler not in ("ddpm", "ddim"):
             raise ValueError(f"unknown sampler {sampler!r}; expected 'ddpm' or 'ddim'")
         x_img = self._images(images)
@@ -194,7 +199,10 @@ class ContourDiffPolicy:
             if sampler == "ddpm":
                 ts = torch.arange(T - 1, -1, -1)
             else:
-                sch.set_timesteps(steps or s.steps, final_timestep=int(s.final_timestep))
+                if timesteps is not None:  # an explicit DDIM schedule instead of steps / final_timestep
+                    sch.set_timesteps(timesteps=timesteps)
+                else:
+                    sch.set_timesteps(steps or s.steps, final_timestep=int(s.final_timestep))
                 ts = sch.timesteps
         fields = None
         if obstacle_masks is not None:

@@ -283,6 +283,11 @@ def validate(method: _Method, model: torch.nn.Module, val: dict, rig_dict: dict)
             "val_offroad_overlap": float(a[:, 2].mean())}
 
 
+def _model_dict(d: dict) -> dict:
+    """A saved ContourDiff model config as JSON, with the defaults of fields added since it was saved."""
+    return json.loads(json.dumps(ModelConfig.from_dict(d).to_dict()))
+
+
 def init_weights(model: torch.nn.Module, cfg: TrainConfig) -> None:
     """Load cfg.init_from's weights into `model` (same architecture; strict), converting the output
     head from x0 to v prediction where the two checkpoints differ that way. A ContourDiff run may
@@ -295,7 +300,7 @@ def init_weights(model: torch.nn.Module, cfg: TrainConfig) -> None:
     theirs = config.get("model")
     extended = False
     if cfg.method == "contourdiff" and theirs is not None:
-        theirs = json.loads(json.dumps(ModelConfig.from_dict(theirs).to_dict()))  # older files: defaults
+        theirs = _model_dict(theirs)
         ps_mine, ps_theirs = tuple(mine.pop("point_strides")), tuple(theirs.pop("point_strides"))
         if ps_mine != ps_theirs:
             if not set(ps_theirs) < set(ps_mine) or ps_mine[:len(ps_theirs)] != ps_theirs:
@@ -314,7 +319,7 @@ def init_weights(model: torch.nn.Module, cfg: TrainConfig) -> None:
             weights[k] = -weights[k]
     if extended:
         have = model.state_dict()
-        n_old = len(ModelConfig.from_dict(config["model"]).fine_strides)
+        n_old = len(ps_theirs) - 1  # their fine strides (all but 8) keep their indices
         new = {k for k in have if k.startswith("point_feat_fine.") and int(k.split(".")[1]) >= n_old}
         missing = set(have) - set(weights)
         if missing != new or set(weights) - set(have):
@@ -363,7 +368,7 @@ def train(data_dir, run_dir: str, cfg: TrainConfig, progress: bool = True, stop_
         free = ("iters", "threads", "lane_change_tokens", "balance_commands")
         same = {k: v for k, v in meta["config"].items() if k not in free}
         if isinstance(same.get("model"), dict):  # a run saved before a model field existed: its default
-            same["model"] = json.loads(json.dumps(ModelConfig.from_dict(same["model"]).to_dict()))
+            same["model"] = _model_dict(same["model"])
         if same != {k: v for k, v in json.loads(json.dumps(cfg.to_dict())).items() if k not in free}:
             raise ValueError(f"{run} holds a run with another configuration (only --iters, --threads, "
                              f"--lane-change-tokens, --balance-commands and the data may change on resume); use another --out")

@@ -76,3 +76,19 @@ def test_v_target_closed_form_and_its_split():
     assert torch.allclose(x0_hat, x0, atol=1e-10) and torch.allclose(eps_hat, eps, atol=1e-10)
     with pytest.raises(ValueError, match="timesteps"):
         s.target(x0, eps)
+
+
+@pytest.mark.parametrize("prediction_type", ["epsilon", "sample", "v_prediction"])
+def test_explicit_timesteps_oracle_returns_x0_and_bad_lists_are_refused(prediction_type):
+    """set_timesteps(timesteps=[...]) as in diffusers: that schedule exactly, and an oracle
+    denoiser still returns x0 through it."""
+    s = DDIMScheduler(SchedulerConfig(prediction_type=prediction_type, clip_sample=None))
+    s.set_timesteps(timesteps=[49, 10, 3, 0])
+    assert s.timesteps.tolist() == [49, 10, 3, 0]
+    x0, x = _sample_with_oracle(s, prediction_type, seed=1, batch=3)
+    assert torch.allclose(x, x0, atol=1e-10)
+    for bad in ([], [10, 10], [0, 49], [50, 0], [49, -1]):
+        with pytest.raises(ValueError, match="strictly decreasing"):
+            s.set_timesteps(timesteps=bad)
+    with pytest.raises(ValueError, match="not both"):
+        s.set_timesteps(2, timesteps=[49, 0])
