@@ -412,6 +412,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--k", type=int, default=None, help="contourdiff: corridors per frame (default: the checkpoint's)")
     ap.add_argument("--ddim-steps", type=int, default=None, help="contourdiff: DDIM steps (default: the checkpoint's)")
     ap.add_argument("--templates", action="store_true", help="contourdiff: start sampling from the command templates")
+    ap.add_argument("--yield-source", default="none", choices=["none", "expert", "oracle"],
+                    help="contourdiff: where the junction stop line comes from (expert, oracle: privileged upper bounds)")
     ap.add_argument("--planner-set", action="append", default=[], metavar="KEY=VALUE",
                     help="the MPC planners (contourdiff, oracle, lane): a corridor_planner.PlannerConfig field by "
                          "dotted name, e.g. selector.stop_quantile=0.2 (repeatable; recorded in the config)")
@@ -440,7 +442,7 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError(f"--traffic must be a finite number >= 0, got {args.traffic}")
         from closed_loop.run import contourdiff_options
 
-        cd_options = contourdiff_options("contourdiff", args.k, args.ddim_steps, args.templates)
+        cd_options = contourdiff_options("contourdiff", args.k, args.ddim_steps, args.templates, args.yield_source)
         overrides = tuple(args.planner_set)
         if overrides:
             from closed_loop.run import planner_config_options

@@ -115,6 +115,7 @@ def run_episode(index: int, cfg: CollectConfig, out_dir: str) -> dict:
     horizon = int(math.ceil(cfg.label.horizon_s / dt))
     n_others = others_steps(cfg.label, dt)
     poses, speeds, actions, frames, snaps = [], [], [], [], []
+    decisions = FrameDecisions.start(env, command, sc)
     t0 = time.perf_counter()
     status, step = None, 0
     while True:
@@ -123,10 +124,13 @@ def run_episode(index: int, cfg: CollectConfig, out_dir: str) -> dict:
         snaps.append(others_world(u.road, ego))
         speeds.append(float(ego.speed))
         k = stride * (cfg.stationary_stride if ego.speed < cfg.stationary_speed else 1)
-        if step % k == 0:
+        log = step % k == 0
+        if log:
             frames.append((step, cam.render(u.road, ego)))
         a = expert.act()
         actions.append(a)
+        if log:
+            decisions.record(env, expert)
         env.step(a)
         mon.update(env)
         step += 1
@@ -160,7 +164,50 @@ def run_episode(index: int, cfg: CollectConfig, out_dir: str) -> dict:
     return write_labelled_episode(out_dir, name, cam, cfg, [f for _, f in frames], steps_logged,
                                   poses_a[steps_logged], np.asarray(speeds)[steps_logged],
                                   np.asarray(actions)[steps_logged], future, command, dt, summary,
-                                  {"frame_stride": stride, "camera": cam_cfg.to_dict()}, others)
+                                  {"frame_stride": stride, "camera": cam_cfg.to_dict()}, others, decisions)
+
+
+class FrameDecisions:
+    """Per logged frame, the yield decisions at the frame's state (what a learned yield decision
+    is trained on; perception.yield_head):
+
+    - `expert_state` (str): the expert's decision (Expert.state: cruise, go, yield, committed, ...);
+    - `expert_stop_m` (m): while it yields, where it means to stop the ego's centre along its
+      route (Expert.stop_m); NaN otherwise;
+    - `yield_stop_m` (m): at a junction, the stop line of the oracle's gap check
+      (closed_loop.oracle: the other vehicles' predicted sweeps against the route, yielded to at
+      the stop line; its "predicted" cut only), as the front bumper's arc length from the ego's
+      centre along the route; NaN when it does not yield and outside junctions.
+
+    `record(env, expert)` right after the expert's act() of a logged step."""
+
+    def __init__(self, oracle=None):
+        self.oracle = oracle
+        self.rows: list[tuple[str, float, float]] = []
+
+    @classmethod
+    def start(cls, env, command: str, scenario) -> "FrameDecisions":
+        from closed_loop.oracle import CorridorOracle, OracleConfig
+
+        oracle = None
+        if scenario.scenario_class == "intersection":
+            oracle = CorridorOracle(env, command, scenario, OracleConfig())
+        return cls(oracle)
+
+    def record(self, env, expert) -> None:
+        stop = float("nan")
+        if self.oracle is not None:
+            cor = self.oracle.corridor(env)
+            if cor.cut_kind == "predicted":
+                stop = float(cor.length_ahead)
+        self.rows.append((str(expert.state), float("nan") if expert.stop_m is None else float(expert.stop_m), stop))
+
+    def arrays(self, T: int) -> dict[str, np.ndarray]:
+        if len(self.rows) != T:
+            raise ValueError(f"decisions: one per frame ({T}), got {len(self.rows)}")
+        return {"expert_state": np.array([r[0] for r in self.rows], dtype="<U16"),
+                "expert_stop_m": np.array([r[1] for r in self.rows], np.float64),
+                "yield_stop_m": np.array([r[2] for r in self.rows], np.float64)}
 
 
 def others_steps(label: LabelConfig, dt: float) -> int:
@@ -173,14 +220,17 @@ def write_labelled_episode(out_dir: str | os.PathLike, name: str, cam: FrontCame
                            frames: list, steps: list[int], ego_pose: np.ndarray, ego_speed: np.ndarray,
                            action: np.ndarray, future_pose: np.ndarray, command: str, dt: float,
                            summary: dict, extra_meta: dict | None = None,
-                           others: list[tuple[np.ndarray, np.ndarray]] | None = None) -> dict:
+                           others: list[tuple[np.ndarray, np.ndarray]] | None = None,
+                           decisions: "FrameDecisions | None" = None) -> dict:
     """Label the logged frames and write the episode file (perception.data format) and its summary,
     atomically. frames: the front camera's frames; steps: their policy steps; ego_pose (T, 3) and
     future_pose (T, F, 3): ISO world poses [m, rad] of the ego at each frame and at t + dt .. t + F dt
     (whoever drove them: the expert's own log, or an expert branch from the frame); ego_speed (T,) m/s;
     action (T, 2) normalized; others: per frame, the other vehicles from the frame on
     (closed_loop.frames.others_relative: poses (S, M, 3) in the frame's ego frame, sizes (M, 2)),
-    stored as `other_future_pose` / `other_size` and read by the conflict cut. Returns the summary
+    stored as `other_future_pose` / `other_size` and read by the conflict cut; decisions: per frame,
+    the yield decisions at the frame's state (FrameDecisions: `expert_state`, `expert_stop_m`,
+    `yield_stop_m`). Returns the summary
     with the label figures added."""
     H, W = cam.H, cam.W
     T = len(frames)
@@ -214,6 +264,8 @@ def write_labelled_episode(out_dir: str | os.PathLike, name: str, cam: FrontCame
             arr["other_size"][j, :len(sz)] = sz
     elif cfg.label.conflict_window_s > 0:
         raise ValueError("the conflict cut (LabelConfig.conflict_window_s > 0) needs the other vehicles' futures")
+    if decisions is not None:
+        arr.update(decisions.arrays(T))
     stats = {"obstacle_overlap": [], "offroad_overlap": [], "contour_iou": []}
     for j, f in enumerate(frames):
         m = len(f.footprints)

@@ -45,7 +45,7 @@ import numpy as np
 from perception.data import MANIFEST, atomic_write_json
 from perception.labels import LabelConfig
 
-from closed_loop.collect import (CollectConfig, build_manifest, check_run_args, episode_job, lane_change_delay,
+from closed_loop.collect import (CollectConfig, FrameDecisions, build_manifest, check_run_args, episode_job, lane_change_delay,
                                  others_steps, parse_commands, prepare_output, run_episodes, write_labelled_episode)
 from closed_loop.frames import others_relative, others_world, vehicle_world_pose
 from closed_loop.front_camera import FrontCamera
@@ -165,6 +165,7 @@ def run_episode(index: int, cfg: DaggerConfig, out_dir: str) -> dict:
     n_others = others_steps(cc.label, dt)
     limit = int(min(cfg.max_steps, sc.max_steps) if cfg.max_steps else sc.max_steps)
     frames, steps, poses, speeds, actions, futures, others = [], [], [], [], [], [], []
+    decisions = FrameDecisions.start(env, command, sc)
     branch_crashed = branch_braked = 0
     expert_steps = fallbacks = 0
     t0 = time.perf_counter()
@@ -196,6 +197,7 @@ def run_episode(index: int, cfg: DaggerConfig, out_dir: str) -> dict:
         expert_steps += int(use_expert)
         if step % k == 0:
             actions.append(np.asarray(a, float))
+            decisions.record(env, expert)  # the decisions at this frame's state
         env.step(a)
         mon.update(env)
         status = mon.status(env)
@@ -216,7 +218,7 @@ def run_episode(index: int, cfg: DaggerConfig, out_dir: str) -> dict:
                                   np.asarray(actions), np.stack(futures), command, dt, summary,
                                   {"frame_stride": stride, "camera": cam_cfg.to_dict(),
                                    "dagger": {"checkpoint": str(planner.checkpoint), "beta": cfg.beta,
-                                              "planner": planner.describe()}}, others)
+                                              "planner": planner.describe()}}, others, decisions)
 
 
 def dagger(out_dir: str | os.PathLike, episodes: int, cfg: DaggerConfig, workers: int = 1,

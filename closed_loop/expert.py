@@ -267,7 +267,9 @@ class Expert:
     last decision: ``cruise``, ``lane_change`` (target lane switched, not reached yet), ``go`` /
     ``yield`` / ``committed`` (intersection), ``emergency`` (full braking) or ``escape`` (full
     acceleration) from the safety filter, ``crashed``. ``debug["blocker"]`` holds the last
-    conflict that made the ego yield.
+    conflict that made the ego yield. ``stop_m`` is, while the state is ``yield``, the distance
+    (m, along the route from the ego's centre) at which the expert means to stop the ego's centre;
+    None in every other state.
 
     The expert keeps internal state (route progress, lane change started, committed), so make one
     per episode, right after ``make_env``, and call ``act`` exactly once per ``env.step``.
@@ -318,6 +320,7 @@ class Expert:
                 raise ValueError(f"{self.command}: no lane {self.target_lane_id} beside lane {ego.lane_index}")
         self.committed = False
         self.state = "init"
+        self.stop_m: float | None = None
         self.debug: dict = {}
         self._last_leader: Vehicle | None = None
         self.last_action_physical = np.zeros(2)
@@ -572,6 +575,7 @@ class Expert:
         """The next normalized action, shape (2,), for ``env.step``."""
         c, e, g = self.cfg, self.ego, self.ghost
         self._sync()
+        self.stop_m = None
         if e.crashed:
             self.state = "crashed"
             return self._finish(self.acc_range[0], 0.0)
@@ -652,6 +656,7 @@ class Expert:
             self.state = "committed"
             return math.inf
         self.state = "yield"
+        self.stop_m = float(d_stop)
         return self._stop_at(d_stop)
 
     def _stop_at(self, d: float) -> float:

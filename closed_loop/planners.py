@@ -339,14 +339,29 @@ def check_checkpoint(folder: str | Path | None) -> Path:
 class ContourDiffPlanner(_MPCPlanner):
     """Ours: the learned ContourDiff model samples K corridors from the front image and the
     command; CorridorPlanner.plan back-projects them, selects the command's mode and runs the MPC.
-    The model is loaded once (at construction) and shared across episodes."""
+    The model is loaded once (at construction) and shared across episodes.
+
+    yield_source: where a stop line at the junction comes from (CorridorPlanner.plan's
+    `stop_line_m`). None: the checkpoint's yield head (perception.yield_head; corridor_planner.
+    yield_stop) when it has one and `PlannerConfig.yield_stop.enabled`, else nowhere (the corridors
+    and their obstacle stop lines alone). "expert":
+    the data-collection expert, stepped alongside, says when it would yield and where it would
+    stop (`Expert.stop_m`). "oracle": the oracle's gap check (closed_loop.oracle: other vehicles'
+    predicted sweeps against the route, yielded to at the stop line), its predicted cut only; the
+    image's own obstacles stay the obstacle stop line's. Both are privileged: upper bounds of what a
+    learned yield decision could give, not deployable planners."""
 
     name = "contourdiff"
     needs_frame = True
+    YIELD_SOURCES = (None, "expert", "oracle")
 
     def __init__(self, checkpoint: str | Path | None = None, k: int | None = None, sampler: str | None = None,
-                 steps: int | None = None, templates=None, policy=None, **kw):
+                 steps: int | None = None, templates=None, policy=None, yield_source: str | None = None, **kw):
         super().__init__(**kw)
+        if yield_source not in self.YIELD_SOURCES:
+            raise ValueError(f"yield_source must be one of {self.YIELD_SOURCES}, got {yield_source!r}")
+        self.yield_source = yield_source
+        self.expert = None
         if policy is None:
             from perception.policy import ContourDiffPolicy
 
@@ -365,22 +380,51 @@ class ContourDiffPlanner(_MPCPlanner):
         """The K contours (K, 50, 2) of this frame and, when the checkpoint has an obstacle head and
         the planner's obstacle stop line is on, the image's predicted obstacle mask (H, W) bool."""
         seed = (self.seed * 100003 + self.step_index) & 0x7FFFFFFF
-        want = self.planner_config.obstacle_stop.enabled and self.policy.has_obstacle_head
-        c = self.policy.predict(image, command, k=self.k, sampler=self.sampler, steps=self.steps,
-                                templates=self.templates, seed=seed, return_obstacles=want)
-        if want:
-            c, prob = c
-            self.last_contours = c[0]
-            return c[0], prob[0] > self.cp.obstacle_threshold(self.policy)
-        self.last_contours = c[0]
-        return c[0]
+        pc = self.planner_config
+        want = pc.obstacle_stop.enabled and self.policy.has_obstacle_head
+        want_y = (self.yield_source is None and pc.yield_stop.enabled and self.policy.has_yield_head
+                  and context_of(self.scenario) in pc.yield_stop.contexts)
+        speed = float(self.env.unwrapped.vehicle.speed)
+        r = self.policy.predict(image, command, k=self.k, sampler=self.sampler, steps=self.steps,
+                                templates=self.templates, seed=seed, return_obstacles=want,
+                                yield_speed=speed if want_y and not self.templates else None)
+        r = r if isinstance(r, tuple) else (r,)
+        self.last_contours = r[0][0]
+        if not (want or want_y):
+            return r[0][0]
+        mask = r[1][0] > self.cp.obstacle_threshold(self.policy) if want else None
+        yld = None
+        if want_y:
+            p, st = r[-1] if not self.templates else self.policy.predict_yield(image, command, speed)
+            yld = (float(p[0]), float(st[0]))
+        return r[0][0], mask, yld
 
     def _reset(self, env) -> None:
         self.cp = self._make_cp(self.rig, self._source)
+        self.expert = self.yield_oracle = None
+        if self.yield_source == "expert":
+            from closed_loop.expert import Expert
+
+            self.expert = Expert(env, self.command, self.scenario)
+        elif self.yield_source == "oracle" and self.scenario.scenario_class == "intersection":
+            self.yield_oracle = CorridorOracle(env, self.command, self.scenario, OracleConfig())
+
+    def _stop_line(self, env) -> float | None:
+        """The junction stop line for this step (front-bumper arc length, m), or None."""
+        if self.yield_oracle is not None:
+            cor = self.yield_oracle.corridor(env)
+            return float(cor.length_ahead) if cor.cut_kind == "predicted" else None
+        if self.expert is None:
+            return None
+        self.expert.act()  # once per env.step: its route progress and commitment follow the episode
+        if self.expert.stop_m is None:
+            return None
+        return float(self.expert.stop_m) + float(self.expert.ego.LENGTH) / 2
 
     def describe(self) -> dict:
         samp = self.policy.sampling
         return {**super().describe(), "checkpoint": None if self.checkpoint is None else str(self.checkpoint),
+                "yield_source": self.yield_source,
                 "k": self.k or samp.k, "sampler": self.sampler or samp.sampler, "steps": self.steps or samp.steps,
                 "templates": self.templates, "mpc": {"dt": self.planner_config.mpc.dt,
                                                      "horizon": self.planner_config.mpc.horizon}}
@@ -389,11 +433,14 @@ class ContourDiffPlanner(_MPCPlanner):
         if frame is None or getattr(frame, "image", None) is None:
             raise RuntimeError("no_frame")
         ego = env.unwrapped.vehicle
+        stop = self._stop_line(env)
         plan = self.cp.plan(frame.image, self.command, speed=float(ego.speed), target_speed=self.target_speed(env),
                             elapsed_s=self.scenario.dt, ego_motion=self.ego_motion(env),
-                            context=context_of(self.scenario))
+                            context=context_of(self.scenario), stop_line_m=stop)
         acc_rng, steer_rng = self.ranges(env)
-        return np.asarray(plan.highway_env_action(acc_rng, steer_rng), dtype=np.float64), _plan_info(plan)
+        info = _plan_info(plan)
+        info["stop_line_m"] = stop
+        return np.asarray(plan.highway_env_action(acc_rng, steer_rng), dtype=np.float64), info
 
     def act(self, env, frame=None):
         action, info = super().act(env, frame)

@@ -71,15 +71,23 @@ def set_torch_threads(n: int | None) -> None:
         torch.set_num_threads(int(n))
 
 
-def contourdiff_options(planner: str, k: int | None, steps: int | None, templates: bool) -> dict:
+def contourdiff_options(planner: str, k: int | None, steps: int | None, templates: bool,
+                        yield_source: str | None = None) -> dict:
     """The contourdiff planner's sampling options from the command line ({} for other planners)."""
     if planner != "contourdiff":
         return {}
+    if yield_source in (None, "none"):
+        yield_source = None
+    elif yield_source not in ("expert", "oracle"):
+        raise ValueError(f"--yield-source must be none, expert or oracle, got {yield_source!r}")
     if k is not None and k < 1:
         raise ValueError(f"--k must be >= 1, got {k}")
     if steps is not None and steps < 1:
         raise ValueError(f"--ddim-steps must be >= 1, got {steps}")
-    return {"k": k, "steps": steps, "templates": True if templates else None}
+    out = {"k": k, "steps": steps, "templates": True if templates else None}
+    if yield_source is not None:
+        out["yield_source"] = yield_source
+    return out
 
 
 MPC_PLANNERS = ("contourdiff", "oracle", "lane")
@@ -379,6 +387,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--k", type=int, default=None, help="contourdiff: corridors sampled per frame (default: the checkpoint's)")
     ap.add_argument("--ddim-steps", type=int, default=None, help="contourdiff: DDIM steps (default: the checkpoint's)")
     ap.add_argument("--templates", action="store_true", help="contourdiff: start sampling from the command templates")
+    ap.add_argument("--yield-source", default="none", choices=["none", "expert", "oracle"],
+                    help="contourdiff: where the junction stop line comes from (expert, oracle: privileged upper bounds)")
     ap.add_argument("--planner-set", action="append", default=[], metavar="KEY=VALUE",
                     help="MPC planners: a corridor_planner.PlannerConfig field by dotted name, e.g. "
                          "selector.stop_quantile=0.2 or mpc.iter_budget_warm=200 (repeatable)")
@@ -398,7 +408,7 @@ def main(argv: list[str] | None = None) -> int:
                             faults=faults, max_steps=args.max_steps, scenario=args.scenario,
                             checkpoint=args.checkpoint, planner_overrides=tuple(args.planner_set))
         planner = make_planner(cfg.planner, checkpoint=cfg.checkpoint, fallback_decel=cfg.fallback_decel,
-                               **contourdiff_options(cfg.planner, args.k, args.ddim_steps, args.templates),
+                               **contourdiff_options(cfg.planner, args.k, args.ddim_steps, args.templates, args.yield_source),
                                **planner_config_options(cfg.planner, cfg.planner_overrides))
     except CheckpointMissing as e:
         print(f"run: error: {e}", file=sys.stderr)

@@ -1580,6 +1580,14 @@ class MPC:
                 alt.iterations += st.total_iter  # info["stop_solve"] is set by the nested solve
                 return alt
             self._prev, self._prev_braked, self.impl._y = prev
+        if stop.overrun:
+            # the car cannot stop inside the corridor any more: it brakes as hard as it may along
+            # the plan's path. The QP's own speed profile does not: its stop line, moved out to the
+            # shortest stop + overrun_margin_m to keep it feasible, moves on with the car at every
+            # replan, and a car at a standstill line at walking pace crept on for ever (the cost's
+            # differences there are below the solver's tolerance)
+            st.X, st.Uq, depth = braked_along(x0, u_prev, st.X, st.Uq, cor, cfg)
+            brake_path = "overrun"
         X, Uq, sc, sv = st.X, st.Uq, st.sc, st.sv
         self._prev = (X.copy(), Uq.copy(), None)
         self._prev_braked = verify_stop is not None

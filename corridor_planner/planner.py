@@ -58,6 +58,7 @@ from corridor_planner.mpc import MPC, MPCConfig, MPCResult, footprint_violation,
 from corridor_planner.obstacle_stop import ObstacleStopConfig, obstacle_stop_lengths
 from corridor_planner.obstacle_tracks import (ObstacleTrackConfig, ObstacleTracker, crossing_stop_lengths,
                                               detect_obstacles)
+from corridor_planner.yield_stop import YieldStopConfig, yield_stop_line
 from perception.camera import CameraRig, default_rig
 from perception.commands import COMMANDS, command_id
 from perception.contour import N_POINTS
@@ -75,6 +76,8 @@ class PlannerConfig:
     selector: SelectorConfig = field(default_factory=SelectorConfig)
     mpc: MPCConfig = field(default_factory=MPCConfig)
     obstacle_stop: ObstacleStopConfig = field(default_factory=ObstacleStopConfig)
+    # at a junction the car waits where the model's yield head says (corridor_planner.yield_stop)
+    yield_stop: YieldStopConfig = field(default_factory=YieldStopConfig)
     # the blind-zone fill leaves out ground an earlier frame saw outside every corridor
     # (corridor_planner.ground_memory; needs odometry: ego_motion, or the previous plan followed)
     ground_memory: GroundMemoryConfig = field(default_factory=GroundMemoryConfig)
@@ -281,6 +284,7 @@ class CorridorPlanner:
         self.policy = policy
         self.model_loads = 0
         self.last_obstacle_mask: np.ndarray | None = None
+        self.last_yield: tuple[float, float] | None = None
         self._frame = 0
         if config.k < 1 or not 0 <= config.template_samples <= config.k:
             raise ValueError(f"need k >= 1 and 0 <= template_samples <= k, got k={config.k}, "
@@ -322,14 +326,20 @@ class CorridorPlanner:
             self._adopt_policy_rig()
         return self.policy
 
-    def sample_contours(self, image: np.ndarray, command: str) -> np.ndarray:
+    def sample_contours(self, image: np.ndarray, command: str, speed: float | None = None,
+                        context: str | None = None) -> np.ndarray:
         """K candidate contours (K, 50, 2) for one image from the model (see the module docstring);
         the image's predicted obstacle mask (H, W) bool, when the model has an obstacle head and the
-        obstacle stop line is on, is kept as `last_obstacle_mask` (else None)."""
+        obstacle stop line is on, is kept as `last_obstacle_mask` (else None); the yield head's
+        (probability, stop distance m), when the model has one, the yield stop line is on, `context`
+        is one of its contexts and `speed` (m/s) is given, as `last_yield` (else None)."""
         cfg = self.cfg
         pol = self.load_model()
         want_obs = cfg.obstacle_stop.enabled and getattr(pol, "has_obstacle_head", False)
+        want_yield = (cfg.yield_stop.enabled and getattr(pol, "has_yield_head", False) and speed is not None
+                      and context in cfg.yield_stop.contexts)
         self.last_obstacle_mask = None
+        self.last_yield = None
         seed = cfg.seed + self._frame
         n_tpl = cfg.template_samples
         out = []
@@ -342,25 +352,37 @@ class CorridorPlanner:
         try:
             if cfg.k - n_tpl > 0:
                 r = pol.predict(image, command, k=cfg.k - n_tpl, sampler=cfg.sampler, steps=cfg.steps,
-                                seed=seed, return_obstacles=want_obs)
+                                seed=seed, return_obstacles=want_obs, yield_speed=speed if want_yield else None)
+                r = r if isinstance(r, tuple) else (r,)
                 if want_obs:
-                    r, prob = r
-                    self.last_obstacle_mask = prob[0] > self.obstacle_threshold(pol)
-                out.append(r[0])
+                    self.last_obstacle_mask = r[1][0] > self.obstacle_threshold(pol)
+                if want_yield:
+                    self.last_yield = (float(r[-1][0][0]), float(r[-1][1][0]))
+                out.append(r[0][0])
             if n_tpl > 0:  # all samples from templates: this pass gives the mask
                 need = want_obs and self.last_obstacle_mask is None
+                need_y = want_yield and self.last_yield is None
                 r = pol.predict(image, None, k=n_tpl, sampler=cfg.sampler, steps=cfg.steps, seed=seed + 7919,
                                 templates=[command], return_obstacles=need)
+                r = r if isinstance(r, tuple) else (r,)
                 if need:
-                    r, prob = r
-                    self.last_obstacle_mask = prob[0] > self.obstacle_threshold(pol)
-                out.append(r[0])
+                    self.last_obstacle_mask = r[1][0] > self.obstacle_threshold(pol)
+                if need_y:  # the template pass has no command token: the head gets the command itself
+                    p, st = pol.predict_yield(image, command, speed)
+                    self.last_yield = (float(p[0]), float(st[0]))
+                out.append(r[0][0])
         finally:
             if threads is not None:
                 import torch
 
                 torch.set_num_threads(threads)
         return np.concatenate(out, 0)
+
+    def yield_threshold(self, policy) -> float:
+        """The probability above which the yield head's decision is "wait": the planner's
+        `yield_stop.threshold`, else the head's own."""
+        t = self.cfg.yield_stop.threshold
+        return float(policy.yield_head.config.threshold if t is None else t)
 
     def obstacle_threshold(self, policy) -> float:
         """The probability above which the obstacle head's pixels are obstacles: the planner's
@@ -422,7 +444,7 @@ class CorridorPlanner:
     # ---- entry points -------------------------------------------------------------------------
     def plan(self, image: np.ndarray, command: str | int, *, speed: float, target_speed: float | None = None,
              elapsed_s: float | None = None, ego_motion: tuple[float, float, float] | None = None,
-             context: str | None = None) -> Plan:
+             context: str | None = None, stop_line_m: float | None = None) -> Plan:
         """Sample K candidate corridors for `image` (the model, or the corridor source) and plan
         (see plan_from_contours for the keyword arguments). timings["model"]: the sampling ms
         ("sample" for a corridor source), "model_load" on the call that loaded it."""
@@ -439,17 +461,31 @@ class CorridorPlanner:
         self._lane_change, planned = self._lane_change_step(cmd, self._motion(self._elapsed(elapsed_s), ego_motion))
         t1 = time.perf_counter()
         obstacle_mask = None
+        yld = None
         if self.corridor_source is not None:
             contours = self.corridor_source(image, planned)
-            if isinstance(contours, tuple):
-                contours, obstacle_mask = contours
+            if isinstance(contours, tuple):  # (contours, obstacle mask[, (yield probability, stop m)])
+                contours, obstacle_mask, *rest = contours
+                yld = rest[0] if rest else None
         else:
-            contours = self.sample_contours(image, planned)
+            contours = self.sample_contours(image, planned, speed=float(speed), context=context)
             obstacle_mask = self.last_obstacle_mask
+            yld = self.last_yield
         sample_ms = _ms(t1)
         self._frame += 1
+        decision = None
+        if yld is not None and self.cfg.yield_stop.enabled and context in self.cfg.yield_stop.contexts:
+            pol = self.policy
+            thr = self.cfg.yield_stop.threshold
+            if thr is None:
+                thr = pol.yield_head.config.threshold if pol is not None and getattr(pol, "yield_head", None) else 0.5
+            line, why = yield_stop_line(yld[0], yld[1], float(speed), self.cfg.yield_stop, float(thr))
+            decision = {"prob": float(yld[0]), "stop_m": float(yld[1]), "decision": why}
+            if line is not None:
+                stop_line_m = line if stop_line_m is None else min(float(stop_line_m), line)
         plan = self._plan_from_contours(contours, cmd, speed, target_speed, elapsed_s, ego_motion, context, planned,
-                                        obstacle_mask)
+                                        obstacle_mask, stop_line_m)
+        plan.info["yield"] = decision
         plan.timings["validate"] = plan.timings.get("validate", 0.0) + (t1 - t0) * 1e3 - load_ms
         plan.timings["model" if self.corridor_source is None else "sample"] = sample_ms
         if load_ms:
@@ -460,19 +496,24 @@ class CorridorPlanner:
     def plan_from_contours(self, contours, command: str | int, *, speed: float,
                            target_speed: float | None = None, elapsed_s: float | None = None,
                            ego_motion: tuple[float, float, float] | None = None,
-                           context: str | None = None, obstacle_mask: np.ndarray | None = None) -> Plan:
+                           context: str | None = None, obstacle_mask: np.ndarray | None = None,
+                           stop_line_m: float | None = None) -> Plan:
         """contours (K, 50, 2) (or (50, 2)) normalized, stitched rig image; command: name or id;
         speed: current speed (m/s; negative is planned as 0); target_speed: wanted speed (None:
         hold the current speed, at least `min_target_speed_mps`); elapsed_s: time since the previous
         call (None: frame_dt_s); ego_motion: the current pose (dx, dy, dyaw) in the previous call's
         ego frame (None: assume the previous plan was followed); context: "intersection",
         "multi_lane" or None for the manoeuvre labels; obstacle_mask: (H, W) bool obstacle pixels of
-        the rig image (None: no obstacle stop line; see the module docstring)."""
+        the rig image (None: no obstacle stop line; see the module docstring); stop_line_m: a stop
+        line from outside the planner (a yield decision, a traffic light): the front bumper stops at
+        or before this arc length (m, from the ego's centre along the chosen corridor's centre line),
+        whichever corridor is driven (None: none)."""
         return self._plan_from_contours(contours, command, speed, target_speed, elapsed_s, ego_motion, context,
-                                        None, obstacle_mask)
+                                        None, obstacle_mask, stop_line_m)
 
     def _plan_from_contours(self, contours, command, speed, target_speed, elapsed_s, ego_motion, context,
-                            planned: str | None = None, obstacle_mask: np.ndarray | None = None) -> Plan:
+                            planned: str | None = None, obstacle_mask: np.ndarray | None = None,
+                            stop_line_m: float | None = None) -> Plan:
         t0 = time.perf_counter()
         cmd = self.validate_command(command)
         v = self.validate_speed(speed)
@@ -501,7 +542,7 @@ class CorridorPlanner:
                 raise ValueError(f"obstacle_mask must be bool (threshold a probability map first), got dtype {om.dtype}")
             obstacle_mask = om
         plan = self._plan(grounds, list(c), cmd, v, vt, elapsed_s, ego_motion, context, timings, t0,
-                          planned=planned, obstacle_mask=obstacle_mask)
+                          planned=planned, obstacle_mask=obstacle_mask, stop_line_m=stop_line_m)
         if memory is not None:
             t1 = time.perf_counter()
             kinds = [g.blind_zone for g in grounds if g.ok]
@@ -520,7 +561,8 @@ class CorridorPlanner:
     def plan_from_polygons(self, polygons, command: str | int, *, speed: float,
                            target_speed: float | None = None, elapsed_s: float | None = None,
                            ego_motion: tuple[float, float, float] | None = None,
-                           context: str | None = None, repair_width: bool = False) -> Plan:
+                           context: str | None = None, repair_width: bool = False,
+                           stop_line_m: float | None = None) -> Plan:
         """Like plan_from_contours with ground polygons ((M, 2) arrays or shapely Polygons, ego
         frame, m) as the candidates. They are taken as the true free space: no blind zone is added
         and (unless repair_width) they are not widened (CorridorConfig.repair_width)."""
@@ -551,7 +593,7 @@ class CorridorPlanner:
             else:
                 grounds.append(GroundPolygon(True, "ok", poly, poly))
         return self._plan(grounds, [None] * len(grounds), cmd, v, vt, elapsed_s, ego_motion, context,
-                          {"validate": _ms(t0), "backproject": 0.0}, t0, repair_width)
+                          {"validate": _ms(t0), "backproject": 0.0}, t0, repair_width, stop_line_m=stop_line_m)
 
     # ---- the pipeline -------------------------------------------------------------------------
     def _elapsed(self, elapsed_s) -> float:
@@ -594,10 +636,18 @@ class CorridorPlanner:
 
     def _plan(self, grounds, contours, cmd, v, vt, elapsed_s, ego_motion, context, timings, t0,
               repair_width: bool | None = None, planned: str | None = None,
-              obstacle_mask: np.ndarray | None = None) -> Plan:
+              obstacle_mask: np.ndarray | None = None, stop_line_m: float | None = None) -> Plan:
         """planned: the command plan() already stepped the lane change for (None: step it here);
-        obstacle_mask: (H, W) bool (validated) for the obstacle stop line, or None."""
+        obstacle_mask: (H, W) bool (validated) for the obstacle stop line, or None; stop_line_m:
+        the caller's stop line (see plan_from_contours)."""
         cfg = self.cfg
+        if stop_line_m is not None:
+            try:
+                stop_line_m = float(stop_line_m)
+            except (TypeError, ValueError):
+                raise ValueError(f"stop_line_m must be a number (m) or None, got {stop_line_m!r}") from None
+            if not math.isfinite(stop_line_m):
+                raise ValueError(f"stop_line_m must be finite (m) or None, got {stop_line_m}")
         ccfg = cfg.corridor if repair_width is None else replace(cfg.corridor, repair_width=bool(repair_width))
         if cfg.repair_px > 0.0:
             f = max(c.intrinsics.fx for c in self.rig.cameras)
@@ -684,6 +734,12 @@ class CorridorPlanner:
             crossing = crossing_stop_lengths([cor], moving, cfg.obstacle_tracks)[0]
             if crossing is not None and crossing < cor.usable_length:
                 cor = capped(cor, crossing)
+        external = None
+        if cor is not None and stop_line_m is not None:
+            # the MPC keeps its front bumper stop_margin_m before usable_length
+            external = stop_line_m + cfg.mpc.stop_margin_m
+            if external < cor.usable_length:
+                cor = capped(cor, external)
         if cor is None:
             # no corridor at all: brake (the MPC's fallback), checked against the best candidate if any
             res = self.mpc._brake(np.array([0.0, 0.0, 0.0, v_plan]), self._u_prev, None, "no_corridor", t1)
@@ -717,7 +773,8 @@ class CorridorPlanner:
                           "max_slack_m": res.max_slack_m, "kept_frames": sel.kept_frames,
                           "stop_cap_m": sel.stop_cap_m, "own_length_m": sel.own_length_m,
                           "obstacle_stop_m": cands[sel.index].features.get("obstacle_stop_m") if sel.index >= 0 else None,
-                          "crossing_stop_m": crossing, "moving_obstacles": None if moving is None else len(moving),
+                          "crossing_stop_m": crossing, "external_stop_m": stop_line_m,
+                          "moving_obstacles": None if moving is None else len(moving),
                           "target_speed": target, "backend": res.backend, "command_planned": cmd,
                           "lane_change_lateral_m": None if self._lane_change is None else
                           float(self._lane_change[1][1]), **res.info})

@@ -7,7 +7,10 @@ Episode file `ep_XXXXXX.npz` (np.savez_compressed), T frames, arrays:
   ContinuousAction; future_pose (T, F, 3) world poses at t + dt .. t + F dt;
   obstacle_footprint (T, M, 4, 2) ego frame m (NaN padded); obstacle_box (T, M, 4) stitched
   pixels u0, v0, u1, v1 (NaN padded / hidden); obstacle_count (T,) int;
-  command (T,) int; meta: a JSON string (scenario, scenario class, seed, dt, rig, configs).
+  command (T,) int; optional: expert_state (T,) str (the expert's decision at the frame's state:
+  cruise, yield, go, committed, ...) and expert_stop_m (T,) m (where it means to stop the ego's
+  centre along its route while yielding, NaN otherwise), other_future_pose / other_size (the other
+  vehicles' futures); meta: a JSON string (scenario, scenario class, seed, dt, rig, configs).
 Files are written atomically (temporary file + os.replace): a killed writer leaves none half-done.
 """
 from __future__ import annotations

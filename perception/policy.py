@@ -15,6 +15,10 @@ Sampling variants (paper §III-C, §IV):
   probability per pixel from the same image features; `obstacle_masks="predicted"` guides with
   its mask (probability > the head's threshold), `return_obstacles=True` also returns the
   probabilities (B, H, W), `predict_obstacles(images)` only them;
+- the yield decision: a checkpoint with a yield head (perception.yield_head) says from the same
+  features whether the ego should wait at a junction and where it would stop:
+  `yield_speed=SPEED` also returns (probability (B,), stop distance (B,) m), `predict_yield`
+  only them;
 - noise templates: `templates=True` starts each sample from its command's template contour (the
   mean of training label contours), `templates=[commands...]` sample j from the template of
   commands[j % len]; forward-noised to t0 with fresh noise per sample, then denoised from t0.
@@ -69,9 +73,10 @@ def obstacle_fields(mask: np.ndarray) -> np.ndarray:
 class ContourDiffPolicy:
     def __init__(self, model: ContourDiff, scheduler_config: SchedulerConfig, rig: CameraRig | None = None,
                  templates: torch.Tensor | None = None, sampling: SamplingConfig = SamplingConfig(),
-                 meta: dict | None = None, obstacle_head=None):
+                 meta: dict | None = None, obstacle_head=None, yield_head=None):
         self.model = model.eval()
         self.obstacle_head = None if obstacle_head is None else obstacle_head.eval()
+        self.yield_head = None if yield_head is None else yield_head.eval()
         self._net = fuse_batchnorm(self.model)  # what predict() runs: BNs folded into the convs
         self.scheduler_config = scheduler_config
         self.ddpm = DDPMScheduler(scheduler_config)
@@ -95,12 +100,42 @@ class ContourDiffPolicy:
         samp = sampling or SamplingConfig(**config.get("sampling", {}))
         from perception.obstacles import head_from_tensors
 
-        head = head_from_tensors(extra, config, model.encoder.out_channels[0])
-        return cls(model, SchedulerConfig(**config["scheduler"]), rig, extra.get("templates"), samp, config, head)
+        from perception.yield_head import head_from_tensors as yield_head_from_tensors
+
+        c8 = model.encoder.out_channels[0]
+        head = head_from_tensors(extra, config, c8)
+        yhead = yield_head_from_tensors(extra, config, c8)
+        return cls(model, SchedulerConfig(**config["scheduler"]), rig, extra.get("templates"), samp, config, head,
+                   yhead)
 
     @property
     def has_obstacle_head(self) -> bool:
         return self.obstacle_head is not None
+
+    @property
+    def has_yield_head(self) -> bool:
+        return self.yield_head is not None
+
+    def _yield(self, f8: torch.Tensor, command, speed) -> tuple[np.ndarray, np.ndarray]:
+        if self.yield_head is None:
+            raise ValueError("this checkpoint has no yield head (train one: python -m perception.yield_head)")
+        B = f8.shape[0]
+        if command is None:
+            raise ValueError("the yield decision needs a command")
+        sp = torch.as_tensor(np.broadcast_to(np.asarray(speed, dtype=np.float32), (B,)).copy())
+        if not torch.isfinite(sp).all():
+            raise ValueError(f"yield speed must be finite (m/s), got {speed!r}")
+        lg, stop = self.yield_head(f8, self._commands(command, B), sp)
+        return torch.sigmoid(lg).float().numpy(), stop.float().numpy()
+
+    @torch.inference_mode()
+    def predict_yield(self, images, command, speed) -> tuple[np.ndarray, np.ndarray]:
+        """images (B, H, W, 3) uint8 (or one (H, W, 3)), command (name / id, or one per image),
+        speed: the ego's speed (m/s, scalar or (B,)) -> (yield probability (B,), stop distance (B,):
+        the front bumper's arc length (m) from the ego's centre along its route where it would
+        stop). The yield head (perception.yield_head; ValueError without one)."""
+        x = self._images(images)
+        return self._yield(self._net.encode(x).f8, command, speed)
 
     def _obstacle_prob(self, f8: torch.Tensor, hw: tuple[int, int]) -> torch.Tensor:
         if self.obstacle_head is None:
@@ -145,13 +180,15 @@ class ContourDiffPolicy:
     def predict(self, images, command=None, k: int | None = None, sampler: str | None = None,
                 steps: int | None = None, obstacle_masks=None, templates=None, seed: int = 0,
                 return_trajectory: bool = False, return_obstacles: bool = False,
-                timesteps: list[int] | None = None):
+                timesteps: list[int] | None = None, yield_speed=None):
         """images: (B, H, W, 3) uint8 RGB (or one (H, W, 3)) -> contours (B, K, N, 2) float32 numpy,
         image-normalized coordinates; with return_obstacles, (contours, obstacle probabilities
         (B, H, W) float32), and with return_trajectory the trajectory last. obstacle_masks: (B, H, W)
         bool, or "predicted" (the obstacle head's). timesteps: an explicit DDIM
         schedule (strictly decreasing, e.g. [49, 10, 0]) instead of `steps` / the final timestep
-        (DDIM from noise only). See the module docstring for the options."""
+        (DDIM from noise only). yield_speed: the ego's speed (m/s): also return the yield head's
+        (probability (B,), stop distance (B,) m) from the same image features (see predict_yield),
+        after the obstacle probabilities. See the module docstring for the options."""
         s = self.sampling
         k = k or s.k
         sampler = sampler or s.sampler
@@ -166,6 +203,7 @@ class ContourDiffPolicy:
         m = self._net
         ctx0 = m.encode(x_img)
         ctx = m.repeat(ctx0, k)
+        yld = None if yield_speed is None else self._yield(ctx0.f8, command, yield_speed)
         want_pred = isinstance(obstacle_masks, str)
         if want_pred and obstacle_masks != "predicted":
             raise ValueError(f"obstacle_masks must be an array or 'predicted', got {obstacle_masks!r}")
@@ -237,7 +275,7 @@ class ContourDiffPolicy:
             if traj is not None:
                 traj.append(x.clone())
         c = m.normalizer.unnormalize(x).reshape(B, k, N, 2).float().numpy()
-        out = (c,) + ((prob,) if return_obstacles else ())
+        out = (c,) + ((prob,) if return_obstacles else ()) + ((yld,) if yld is not None else ())
         if return_trajectory:
             out += ([m.normalizer.unnormalize(t).reshape(B, k, N, 2).numpy() for t in traj],)
         return out if len(out) > 1 else c

@@ -121,3 +121,24 @@ def test_conflict_cut_benchmark_reproduces_the_stored_labels(small_dataset):
     assert sum(r["changed_by_command"].values()) == r["changed"]
     with pytest.raises(ValueError, match="must be > 0"):
         count_changes(out, 0.0)
+
+
+def test_frames_carry_the_yield_decisions(small_dataset):
+    """Every frame stores the expert's decision (state, where it means to stop while it yields) and,
+    at a junction, the oracle gap check's stop line (NaN: go): the yield head's labels."""
+    out, _, _ = small_dataset
+    seen = set()
+    for f in sorted(out.glob("ep_*.npz")):
+        with np.load(f) as z:
+            meta = json.loads(str(z["meta"]))
+            st, es, ys = z["expert_state"], z["expert_stop_m"], z["yield_stop_m"]
+            assert len(st) == len(es) == len(ys) == len(z["step"])
+            assert (np.isfinite(es) == (st == "yield")).all()
+            assert (ys[np.isfinite(ys)] >= 0).all()
+            if meta["scenario_class"] != "intersection":
+                assert np.isnan(ys).all() and not np.isin(st, ["yield", "go", "committed"]).any()
+            else:
+                assert np.isin(st, ["go", "yield", "committed"]).all()
+                assert st[-1] == "committed"  # it ended past the line
+            seen.add(meta["scenario_class"])
+    assert seen == {"intersection", "multi_lane"}

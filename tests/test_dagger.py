@@ -57,8 +57,10 @@ def test_expert_driven_dagger_gives_collects_labels(tmp_path):
     with np.load(tmp_path / "collect" / "ep_000000.npz") as a, np.load(tmp_path / "dagger" / "ep_000000.npz") as b:
         n = len(b["step"])
         assert n == 5 and list(b["step"]) == list(a["step"][:n])  # stride 2 over 9 steps
-        for key in ("image", "ego_pose", "action", "valid", "label_mask"):
+        for key in ("image", "ego_pose", "action", "valid", "label_mask", "expert_state"):
             np.testing.assert_array_equal(a[key][:n], b[key])
+        for key in ("expert_stop_m", "yield_stop_m"):  # the decisions at the same states are the same
+            np.testing.assert_allclose(a[key][:n], b[key], atol=1e-9)
         np.testing.assert_allclose(a["future_pose"][:n], b["future_pose"], atol=1e-9)
         np.testing.assert_allclose(a["contour"][:n], b["contour"], atol=1e-6)
         oa, ob = a["other_future_pose"][:n], b["other_future_pose"]  # padded to each file's most vehicles

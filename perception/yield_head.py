@@ -1,0 +1,338 @@
+"""A yield head on ContourDiff's image features: at a junction, should the ego wait, and where?
+
+The corridor samples show where the ego may drive now; they do not show that a car approaching
+the junction will be in the crossing when the ego gets there. One image holds no speeds, but the
+positions of the other cars around the junction, the command and the ego's own speed say much of
+it. This head learns the decision of a gap check that sees everything (the training data's
+`yield_stop_m`, written by the driving-log tools: the stop line of a privileged gap check, NaN
+when it lets the ego go) from the stride-8 feature map the contour denoiser already computes
+(`encode`, once per image):
+
+    f8 (B, C8, h, w) -> conv1x1 -> ReLU -> conv3x3 stride 2 -> ReLU -> flatten (the layout matters:
+    where a car is decides) ++ one-hot command ++ speed / speed_scale -> MLP -> (yield logit,
+    stop distance)
+
+The stop distance is the front bumper's arc length (m) from the ego's centre along its route
+(the corridor planner's `stop_line_m`). The head is trained with the ContourDiff weights frozen
+(`python -m perception.yield_head`), so a checkpoint with a head samples exactly the corridors it
+sampled without one; it is stored in the checkpoint folder as extra tensors `yield_head.*` with its
+config and validation figures under config.json["yield_head"], and `ContourDiffPolicy` loads it
+when present. Only frames of the junction commands in intersection scenes train it.
+
+    python -m perception.yield_head --checkpoint CKPT --data DIR [DIR ...] --out RUN [--iters N]
+
+RUN/ gets metrics.csv (validation figures during training), state.safetensors + state.json
+(resume after a kill: rerun the same command) and checkpoint/ (CKPT's files plus the head).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import shutil
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+from tqdm import tqdm
+
+from perception.commands import COMMANDS, command_id
+
+PREFIX = "yield_head."
+JUNCTION_COMMANDS = ("turn_left", "turn_right", "go_straight")
+
+
+@dataclass(frozen=True)
+class YieldHeadConfig:
+    channels: int = 32  # channels of the two convolutions
+    hidden: int = 128  # width of the MLP
+    dropout: float = 0.2
+    feature_hw: tuple[int, int] = (12, 48)  # the stride-8 map's size (the image's / 8)
+    speed_scale_mps: float = 10.0
+    stop_scale_m: float = 10.0
+    threshold: float = 0.5  # probability above which the ego yields (the planner's default)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+class YieldHead(nn.Module):
+    """Stride-8 features (B, C8, h, w), command ids (B,), ego speed (B,) m/s -> (yield logits (B,),
+    stop distances (B,) m, >= 0)."""
+
+    def __init__(self, in_channels: int, config: YieldHeadConfig = YieldHeadConfig()):
+        super().__init__()
+        self.config = config
+        c = config.channels
+        self.conv = nn.Sequential(nn.Conv2d(in_channels, c, 1), nn.ReLU(inplace=True),
+                                  nn.Conv2d(c, c, 3, stride=2, padding=1), nn.ReLU(inplace=True))
+        h, w = config.feature_hw
+        n = c * ((h + 1) // 2) * ((w + 1) // 2)
+        self.mlp = nn.Sequential(nn.Linear(n + len(COMMANDS) + 1, config.hidden), nn.ReLU(inplace=True),
+                                 nn.Dropout(config.dropout), nn.Linear(config.hidden, 2))
+
+    def forward(self, f8: torch.Tensor, command: torch.Tensor, speed: torch.Tensor):
+        if tuple(f8.shape[-2:]) != tuple(self.config.feature_hw):
+            raise ValueError(f"yield head: features are {tuple(f8.shape[-2:])}, the head was built for "
+                             f"{tuple(self.config.feature_hw)}")
+        z = self.conv(f8).flatten(1)
+        onehot = F.one_hot(command.long().clamp(0, len(COMMANDS) - 1), len(COMMANDS)).to(z.dtype)
+        v = (speed.to(z.dtype) / self.config.speed_scale_mps)[:, None]
+        o = self.mlp(torch.cat([z, onehot, v], 1))
+        return o[:, 0], F.softplus(o[:, 1]) * self.config.stop_scale_m
+
+
+def head_from_tensors(extra: dict[str, torch.Tensor], config: dict, in_channels: int) -> YieldHead | None:
+    """The head stored in a checkpoint (extra tensors `yield_head.*`, config["yield_head"]), or None."""
+    if "yield_head" not in config:
+        return None
+    d = dict(config["yield_head"]["config"])
+    d["feature_hw"] = tuple(d["feature_hw"])
+    head = YieldHead(in_channels, YieldHeadConfig(**d))
+    sd = {k[len(PREFIX):]: v for k, v in extra.items() if k.startswith(PREFIX)}
+    if not sd:
+        raise ValueError("config.json names a yield head but the weights file has no yield_head.* tensors")
+    head.load_state_dict(sd)
+    return head.eval()
+
+
+def decision_scores(prob: np.ndarray, target: np.ndarray, threshold: float = 0.5) -> dict:
+    """prob (F,) yield probabilities, target (F,) bool -> accuracy, precision, recall, balanced
+    accuracy and the share of positives (NaN where undefined)."""
+    pred = np.asarray(prob) > threshold
+    t = np.asarray(target, bool)
+    tp, fp, fn, tn = (int(np.sum(pred & t)), int(np.sum(pred & ~t)), int(np.sum(~pred & t)), int(np.sum(~pred & ~t)))
+    nan = float("nan")
+    rec = tp / (tp + fn) if tp + fn else nan
+    spec = tn / (tn + fp) if tn + fp else nan
+    return {"accuracy": (tp + tn) / max(len(t), 1), "precision": tp / (tp + fp) if tp + fp else nan,
+            "recall": rec, "balanced_accuracy": 0.5 * (rec + spec), "positives": float(t.mean()) if len(t) else nan}
+
+
+# ---------------------------------------------------------------------------------------------- training
+@dataclass(frozen=True)
+class YieldTrainConfig:
+    iters: int = 3000
+    batch: int = 128
+    lr: float = 1e-3
+    weight_decay: float = 1e-3
+    stop_weight: float = 1.0  # weight of the stop distance's L1 loss (in units of stop_scale_m)
+    # perception.train's split: episode e is validation when e % n == n - 1 (the last one when no e is)
+    val_every_nth_episode: int = 12
+    val_interval: int = 500
+    ckpt_interval: int = 500
+    encode_batch: int = 64
+    seed: int = 0
+    threads: int = 2
+    head: YieldHeadConfig = field(default_factory=YieldHeadConfig)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def _episodes(data_dirs, cfg: YieldTrainConfig):
+    """Yield (split, images (T, H, W, 3) uint8, commands (T,), speeds (T,) m/s, yield stops (T,) m
+    (NaN: go)) per episode with yield labels, junction commands in intersection scenes only."""
+    from perception.data import EPISODE_GLOB
+
+    for d in data_dirs:
+        files = sorted(Path(d).glob(EPISODE_GLOB))
+        if not files:
+            raise FileNotFoundError(f"no episode files in {d}")
+        n = cfg.val_every_nth_episode
+        val = {e for e in range(len(files)) if e % n == n - 1} or ({len(files) - 1} if len(files) >= 2 else set())
+        for e, f in enumerate(files):
+            with np.load(f, allow_pickle=False) as z:
+                if "yield_stop_m" not in z.files:
+                    continue
+                meta = json.loads(str(z["meta"]))
+                if meta.get("scenario_class") != "intersection":
+                    continue
+                cmd = z["command"]
+                keep = np.isin(cmd, [command_id(c) for c in JUNCTION_COMMANDS])
+                if not keep.any():
+                    continue
+                yield (("val" if e in val else "train"), z["image"][keep], cmd[keep], z["ego_speed"][keep],
+                       z["yield_stop_m"][keep])
+
+
+@torch.inference_mode()
+def precompute(policy, data_dirs, cfg: YieldTrainConfig, progress: bool = True) -> dict:
+    """Frozen stride-8 features (float16) and labels of every frame, split by episode.
+    -> {"train"/"val": {"f8": (F, C, h, w), "command": (F,), "speed": (F,), "stop": (F,) (NaN: go)}}."""
+    net = policy._net
+    out = {p: {"f8": [], "command": [], "speed": [], "stop": []} for p in ("train", "val")}
+    bar = tqdm(desc="features", unit="fr", disable=not progress, file=sys.stderr, mininterval=2)
+    for part, img, cmd, speed, stop in _episodes(data_dirs, cfg):
+        for i in range(0, len(img), cfg.encode_batch):
+            x = torch.from_numpy(np.ascontiguousarray(img[i:i + cfg.encode_batch]))
+            out[part]["f8"].append(net.encode(x).f8.half())
+            bar.update(len(x))
+        out[part]["command"].append(torch.from_numpy(cmd.astype(np.int64)))
+        out[part]["speed"].append(torch.from_numpy(speed.astype(np.float32)))
+        out[part]["stop"].append(torch.from_numpy(stop.astype(np.float32)))
+    bar.close()
+    res = {}
+    for p, d in out.items():
+        if not d["f8"]:
+            raise ValueError(f"no {p} frames with yield labels (junction episodes written with yield_stop_m; need at "
+                             f"least {cfg.val_every_nth_episode} episodes per folder for a validation split)")
+        res[p] = {k: torch.cat(v) for k, v in d.items()}
+    return res
+
+
+def loss_fn(logit, stop_pred, target_stop, pos_weight: float, stop_weight: float, stop_scale: float):
+    """BCE (positives: a finite target stop, weighted by pos_weight) + stop_weight * L1 of the stop
+    distance on the positives (in units of stop_scale metres)."""
+    y = torch.isfinite(target_stop)
+    bce = F.binary_cross_entropy_with_logits(logit, y.to(logit.dtype),
+                                             pos_weight=torch.tensor(pos_weight, dtype=logit.dtype))
+    if y.any():
+        l1 = (stop_pred[y] - target_stop[y]).abs().mean() / stop_scale
+    else:
+        l1 = logit.new_zeros(())
+    return bce + stop_weight * l1
+
+
+@torch.inference_mode()
+def validate(head: YieldHead, val: dict, threshold: float, batch: int = 256) -> dict:
+    probs, stops = [], []
+    for i in range(0, len(val["f8"]), batch):
+        lg, st = head(val["f8"][i:i + batch].float(), val["command"][i:i + batch], val["speed"][i:i + batch])
+        probs.append(torch.sigmoid(lg).numpy())
+        stops.append(st.numpy())
+    p, s = np.concatenate(probs), np.concatenate(stops)
+    t = val["stop"].numpy()
+    y = np.isfinite(t)
+    out = {f"val_{k}": v for k, v in decision_scores(p, y, threshold).items()}
+    out["val_stop_mae_m"] = float(np.mean(np.abs(s[y] - t[y]))) if y.any() else float("nan")
+    return out
+
+
+def train_yield_head(checkpoint: str | None, data_dirs, out: str, cfg: YieldTrainConfig = YieldTrainConfig(),
+                     progress: bool = True, stop_at: int | None = None) -> dict | None:
+    """Train the head on the frozen features of `checkpoint` (None: the shipped one); write
+    out/checkpoint (the checkpoint's files plus the head) and return its config["yield_head"].
+    Resumes from out/state.* when present. stop_at: stop after that step with the state saved and
+    no checkpoint written, returning None (what a kill leaves; tests)."""
+    from perception.checkpoint import (load_checkpoint, load_tensors, optimizer_from_tensors, optimizer_to_tensors,
+                                       save_checkpoint, save_tensors)
+    from perception.data import atomic_write_json
+    from perception.policy import DEFAULT_CHECKPOINT, ContourDiffPolicy
+    from perception.train import append_metrics_row
+
+    torch.set_num_threads(cfg.threads)
+    run = Path(out)
+    run.mkdir(parents=True, exist_ok=True)
+    src = Path(checkpoint) if checkpoint is not None else DEFAULT_CHECKPOINT
+    dirs = [str(d) for d in ([data_dirs] if isinstance(data_dirs, (str, Path)) else data_dirs)]
+    policy = ContourDiffPolicy.from_checkpoint(src)
+    H, W = policy.image_hw
+    hcfg = YieldHeadConfig(**{**cfg.head.to_dict(), "feature_hw": (math.ceil(H / 8), math.ceil(W / 8))})
+    cfg = YieldTrainConfig(**{**{k: getattr(cfg, k) for k in cfg.__dataclass_fields__}, "head": hcfg})
+    run_cfg = json.loads(json.dumps({"checkpoint": str(src), "data": dirs, "train": cfg.to_dict()}))
+    state_json = run / "state.json"
+    if state_json.exists():
+        old = json.loads(state_json.read_text())
+        if old["run"] != run_cfg:
+            raise ValueError(f"{run} holds a run with another configuration; use another --out")
+    data = precompute(policy, dirs, cfg, progress)
+    torch.manual_seed(cfg.seed)
+    head = YieldHead(policy.model.encoder.out_channels[0], hcfg)
+    if tuple(data["train"]["f8"].shape[-2:]) != hcfg.feature_hw:
+        raise ValueError(f"features are {tuple(data['train']['f8'].shape[-2:])}, expected {hcfg.feature_hw}")
+    opt = torch.optim.AdamW(head.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg.lr, total_steps=cfg.iters, pct_start=0.1)
+    g = torch.Generator().manual_seed(cfg.seed)
+    step = 0
+    if state_json.exists():
+        st = json.loads(state_json.read_text())
+        t = load_tensors(run / "state.safetensors")
+        head.load_state_dict({k[len(PREFIX):]: v for k, v in t.items() if k.startswith(PREFIX)})
+        optimizer_from_tensors(opt, t, st["optimizer"])
+        sched.load_state_dict(st["scheduler"])
+        g.set_state(t["rng.generator"])
+        torch.set_rng_state(t["rng.torch"])
+        step = int(st["step"])
+    tr = data["train"]
+    n = len(tr["f8"])
+    pos = float(torch.isfinite(tr["stop"]).float().mean())
+    pos_weight = (1.0 - pos) / max(pos, 1e-6)  # the two decisions weigh alike
+
+    def save_state():
+        ot, ometa = optimizer_to_tensors(opt)
+        tensors = {**{PREFIX + k: v for k, v in head.state_dict().items()}, **ot, "rng.generator": g.get_state(),
+                   "rng.torch": torch.get_rng_state()}
+        save_tensors(run / "state.safetensors", tensors)
+        atomic_write_json(state_json, {"run": run_cfg, "step": step, "optimizer": ometa,
+                                       "scheduler": sched.state_dict()})
+
+    metrics_csv = run / "metrics.csv"
+    t0 = time.time()
+    last = {}
+    bar = tqdm(total=cfg.iters, initial=step, desc="train yield head", unit="it", disable=not progress,
+               file=sys.stderr, mininterval=2)
+    head.train()
+    while step < cfg.iters:
+        idx = torch.randint(0, n, (cfg.batch,), generator=g)
+        lg, sp = head(tr["f8"][idx].float(), tr["command"][idx], tr["speed"][idx])
+        loss = loss_fn(lg, sp, tr["stop"][idx], pos_weight, cfg.stop_weight, hcfg.stop_scale_m)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        sched.step()
+        step += 1
+        bar.update(1)
+        if step % cfg.val_interval == 0 or step == cfg.iters:
+            head.eval()
+            last = {"step": step, "loss": float(loss.detach()), **validate(head, data["val"], hcfg.threshold),
+                    "elapsed_s": round(time.time() - t0, 1)}
+            head.train()
+            append_metrics_row(metrics_csv, last)
+        if step % cfg.ckpt_interval == 0 or step == cfg.iters or step == stop_at:
+            save_state()
+        if step == stop_at:
+            bar.close()
+            return None
+    bar.close()
+    head.eval()
+    weights, config, extra = load_checkpoint(src)
+    extra = {k: v for k, v in extra.items() if not k.startswith(PREFIX)}
+    extra.update({PREFIX + k: v for k, v in head.state_dict().items()})
+    config = dict(config)
+    config["yield_head"] = {"config": hcfg.to_dict(), "train": cfg.to_dict(), "data": dirs,
+                            "frames_train": int(n), "frames_val": int(len(data["val"]["f8"])),
+                            "positives_train": pos, "val": last, "source_checkpoint": str(src)}
+    ck = run / "checkpoint"
+    save_checkpoint(ck, weights, config, extra)
+    for f in src.iterdir():  # anything else the checkpoint folder holds (a README) travels along
+        if f.is_file() and f.name not in ("config.json", "model.safetensors") and not (ck / f.name).exists():
+            shutil.copy2(f, ck / f.name)
+    return config["yield_head"]
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description="train the yield head on a frozen ContourDiff checkpoint")
+    ap.add_argument("--checkpoint", default=None, help="ContourDiff checkpoint folder (default: the shipped one)")
+    ap.add_argument("--data", nargs="+", required=True, help="dataset folder(s) made by collect / dagger")
+    ap.add_argument("--out", required=True, help="run folder (metrics.csv, state, checkpoint/)")
+    ap.add_argument("--iters", type=int, default=YieldTrainConfig.iters)
+    ap.add_argument("--batch", type=int, default=YieldTrainConfig.batch)
+    ap.add_argument("--lr", type=float, default=YieldTrainConfig.lr)
+    ap.add_argument("--seed", type=int, default=YieldTrainConfig.seed)
+    ap.add_argument("--threads", type=int, default=YieldTrainConfig.threads)
+    ap.add_argument("--no-progress", action="store_true")
+    a = ap.parse_args(argv)
+    cfg = YieldTrainConfig(iters=a.iters, batch=a.batch, lr=a.lr, seed=a.seed, threads=a.threads)
+    res = train_yield_head(a.checkpoint, a.data, a.out, cfg, progress=not a.no_progress)
+    print(json.dumps(res["val"]))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

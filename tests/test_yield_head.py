@@ -1,0 +1,157 @@
+"""The yield head: decision scores on known counts, learning a decision the image shows, resume after
+a kill, the checkpoint round trip (the corridors stay the checkpoint's), and the planner's yield
+stop line with its commitment rule."""
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from corridor_planner.yield_stop import YieldStopConfig, yield_stop_line
+from perception.checkpoint import load_checkpoint
+from perception.commands import command_id
+from perception.data import write_episode
+from perception.policy import DEFAULT_CHECKPOINT, ContourDiffPolicy
+from perception.yield_head import (YieldHead, YieldHeadConfig, YieldTrainConfig, decision_scores,
+                                   train_yield_head)
+
+
+def test_decision_scores_on_known_counts():
+    prob = np.array([0.9, 0.8, 0.2, 0.7, 0.1, 0.3])
+    tgt = np.array([True, True, True, False, False, False])  # tp 2, fn 1, fp 1, tn 2
+    s = decision_scores(prob, tgt)
+    assert s["accuracy"] == pytest.approx(4 / 6) and s["precision"] == pytest.approx(2 / 3)
+    assert s["recall"] == pytest.approx(2 / 3) and s["balanced_accuracy"] == pytest.approx(2 / 3)
+    assert s["positives"] == pytest.approx(0.5)
+    assert np.isnan(decision_scores(np.zeros(3), np.zeros(3, bool))["recall"])
+
+
+def test_the_head_checks_its_feature_size():
+    head = YieldHead(16, YieldHeadConfig(feature_hw=(12, 48)))
+    lg, stop = head(torch.randn(3, 16, 12, 48), torch.tensor([0, 1, 2]), torch.tensor([0.0, 5.0, 9.0]))
+    assert lg.shape == (3,) and stop.shape == (3,) and bool((stop >= 0).all())
+    with pytest.raises(ValueError, match="built for"):
+        head(torch.randn(1, 16, 6, 24), torch.tensor([0]), torch.tensor([1.0]))
+
+
+def _episode(path, rng, yields: np.ndarray, scenario_class="intersection", command="turn_left"):
+    """Frames whose decision the image shows: a bright block left of the centre means "wait, 8 m"."""
+    T = len(yields)
+    img = rng.integers(40, 90, size=(T, 96, 384, 3)).astype(np.uint8)
+    img[yields, 40:70, 120:170] = 250
+    arrays = {"image": img, "command": np.full(T, command_id(command), np.int64),
+              "ego_speed": rng.uniform(0.0, 9.0, T), "yield_stop_m": np.where(yields, 8.0, np.nan),
+              "expert_state": np.array(["yield" if y else "go" for y in yields])}
+    write_episode(path, arrays, {"scenario_class": scenario_class})
+
+
+@pytest.fixture(scope="module")
+def yield_data(tmp_path_factory):
+    d = tmp_path_factory.mktemp("yield_ds")
+    rng = np.random.default_rng(7)
+    for e in range(6):
+        _episode(d / f"ep_{e:06d}.npz", rng, rng.random(24) < 0.4)
+    # frames the head must not train on: a highway scene and a follow_lane command
+    _episode(d / "ep_000006.npz", rng, np.ones(10, bool), scenario_class="multi_lane")
+    _episode(d / "ep_000007.npz", rng, np.ones(10, bool), command="follow_lane")
+    return d
+
+
+CFG = YieldTrainConfig(iters=150, batch=32, lr=3e-3, val_interval=75, ckpt_interval=75, val_every_nth_episode=3)
+
+
+@pytest.fixture(scope="module")
+def head_run(yield_data, tmp_path_factory):
+    out = tmp_path_factory.mktemp("yh") / "run"
+    torch.manual_seed(0)
+    res = train_yield_head(str(DEFAULT_CHECKPOINT), [str(yield_data)], str(out), CFG, progress=False)
+    return out, res
+
+
+def test_the_head_learns_a_decision_the_image_shows(head_run):
+    out, res = head_run
+    # episodes 2 and 5 (and 8, absent) are validation; 6 and 7 are not junction frames
+    assert res["frames_train"] == 4 * 24 and res["frames_val"] == 2 * 24
+    v = res["val"]
+    assert v["step"] == CFG.iters
+    assert v["val_balanced_accuracy"] >= 0.95, v
+    assert v["val_stop_mae_m"] < 1.5, v
+    rows = (out / "metrics.csv").read_text().strip().splitlines()
+    assert rows[0].startswith("step,loss,val_accuracy") and len(rows) == 3
+
+
+def test_resume_after_kill_gives_the_same_head(head_run, yield_data, tmp_path):
+    out, _ = head_run
+    src = str(DEFAULT_CHECKPOINT)
+    assert train_yield_head(src, [str(yield_data)], str(tmp_path / "b"), CFG, progress=False, stop_at=75) is None
+    assert not (tmp_path / "b" / "checkpoint").exists()
+    train_yield_head(src, [str(yield_data)], str(tmp_path / "b"), CFG, progress=False)
+    _, _, ea = load_checkpoint(out / "checkpoint")
+    _, _, eb = load_checkpoint(tmp_path / "b" / "checkpoint")
+    heads = [k for k in ea if k.startswith("yield_head.")]
+    assert len(heads) == 8
+    for k in heads:
+        torch.testing.assert_close(ea[k], eb[k], rtol=0, atol=0)
+    with pytest.raises(ValueError, match="another configuration"):
+        train_yield_head(src, [str(yield_data)], str(out), YieldTrainConfig(iters=7), progress=False)
+
+
+def test_a_checkpoint_with_a_yield_head_samples_the_same_corridors(head_run, yield_data):
+    out, _ = head_run
+    plain = ContourDiffPolicy.from_checkpoint(DEFAULT_CHECKPOINT)
+    withh = ContourDiffPolicy.from_checkpoint(out / "checkpoint")
+    assert withh.has_yield_head and not plain.has_yield_head and withh.has_obstacle_head
+    w0, _, e0 = load_checkpoint(DEFAULT_CHECKPOINT)
+    w1, _, e1 = load_checkpoint(out / "checkpoint")
+    for k in w0:
+        assert torch.equal(w0[k], w1[k])
+    for k in e0:  # the obstacle head and the templates travel unchanged
+        assert torch.equal(e0[k], e1[k])
+    z = np.load(yield_data / "ep_000002.npz")
+    img = z["image"][:4]
+    c0 = plain.predict(img, "turn_left", k=3, seed=5)
+    c1, prob, (py, stop) = withh.predict(img, "turn_left", k=3, seed=5, return_obstacles=True, yield_speed=3.0)
+    np.testing.assert_array_equal(c0, c1)
+    assert prob.shape == (4, 96, 384)
+    p2, s2 = withh.predict_yield(img, "turn_left", 3.0)
+    np.testing.assert_allclose(py, p2, atol=1e-6)
+    np.testing.assert_allclose(stop, s2, atol=1e-5)
+    assert py.shape == (4,) and stop.shape == (4,) and ((py > 0.5) == np.isfinite(z["yield_stop_m"][:4])).all()
+    with pytest.raises(ValueError, match="no yield head"):
+        plain.predict_yield(img, "turn_left", 3.0)
+    with pytest.raises(ValueError, match="finite"):
+        withh.predict_yield(img, "turn_left", float("nan"))
+    cfg = json.loads((out / "checkpoint" / "config.json").read_text())
+    assert cfg["yield_head"]["config"]["feature_hw"] == [12, 48] and "obstacle_head" in cfg
+
+
+def test_the_planner_waits_where_the_head_says_at_a_junction_only(head_run, yield_data):
+    from corridor_planner import CorridorPlanner, PlannerConfig
+
+    out, _ = head_run
+    pol = ContourDiffPolicy.from_checkpoint(out / "checkpoint")
+    z = np.load(yield_data / "ep_000002.npz")
+    ys = np.isfinite(z["yield_stop_m"])
+    wait, go = int(np.flatnonzero(ys)[0]), int(np.flatnonzero(~ys)[0])
+    cp = CorridorPlanner(policy=pol)
+    p = cp.plan(z["image"][wait], "turn_left", speed=0.0, context="intersection")
+    assert p.info["yield"]["decision"] == "yield" and p.info["external_stop_m"] == pytest.approx(p.info["yield"]["stop_m"])
+    cp.reset()
+    p = cp.plan(z["image"][go], "turn_left", speed=0.0, context="intersection")
+    assert p.info["yield"]["decision"] == "go" and p.info["external_stop_m"] is None
+    cp.reset()
+    p = cp.plan(z["image"][wait], "turn_left", speed=0.0, context="multi_lane")
+    assert p.info["yield"] is None and p.info["external_stop_m"] is None
+    off = CorridorPlanner(policy=pol, config=PlannerConfig().with_overrides(["yield_stop.enabled=false"]))
+    p = off.plan(z["image"][wait], "turn_left", speed=0.0, context="intersection")
+    assert p.info["yield"] is None and p.info["external_stop_m"] is None
+
+
+def test_yield_stop_line_commits_once_the_line_is_out_of_reach():
+    cfg = YieldStopConfig()  # commit_decel 4.5 m/s^2, car 5 m long
+    assert yield_stop_line(0.4, 10.0, 5.0, cfg, 0.5) == (None, "go")
+    assert yield_stop_line(0.9, 10.0, 5.0, cfg, 0.5) == (10.0, "yield")  # needs 25 / 15 = 1.7 m/s^2
+    # 10 m/s needs 100 / (2 * 7.5) = 6.7 m/s^2 before a line 10 m ahead: committed
+    assert yield_stop_line(0.9, 10.0, 10.0, cfg, 0.5) == (None, "committed")
+    # at walking pace at (or just past) the line it holds
+    assert yield_stop_line(0.9, 2.3, 0.4, cfg, 0.5) == (2.3, "yield")
