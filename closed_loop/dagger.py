@@ -267,14 +267,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--conflict-window", type=float, default=LabelConfig.conflict_window_s, metavar="S",
                     help="also cut each label where another vehicle will be within S s after the ego "
                          "(perception.labels; 0: the paper's label, default %(default)s)")
+    ap.add_argument("--stationary-stride", type=int, default=CollectConfig.stationary_stride,
+                    help="log every n-th step while the ego stands (a waiting car's frames are near copies)")
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
     if args.conflict_window < 0:
         ap.error("--conflict-window must be >= 0")
+    if args.stationary_stride < 1:
+        ap.error("--stationary-stride must be >= 1")
     try:
         cc = CollectConfig(seed=args.seed, commands=parse_commands(args.commands), traffic=args.traffic,
                            randomize_appearance=args.randomize_appearance,
-                           label=LabelConfig(conflict_window_s=args.conflict_window))
+                           label=LabelConfig(conflict_window_s=args.conflict_window),
+                           stationary_stride=args.stationary_stride)
         cfg = DaggerConfig(collect=cc, checkpoint=args.checkpoint, beta=args.beta, max_steps=args.max_steps,
                            branch_brake_alternative=not args.no_brake_alternative)
         m = dagger(args.out, args.episodes, cfg, workers=args.workers, progress=not args.quiet)

@@ -11,7 +11,8 @@ Candidate sources:
   is missing). K = PlannerConfig.k samples: `k - template_samples` with the command's token,
   `template_samples` unconditioned from the command's noise template (ContourDiffPolicy.predict).
   `corridor_source(image, command) -> (K, 50, 2)` given at construction replaces the model (or
-  -> (contours, obstacle_mask (H, W) bool) to give the obstacle stop line a mask too);
+  -> (contours, obstacle_mask (H, W) bool or None) to give the obstacle stop line a mask too, or
+  -> (contours, obstacle_mask, (yield probability, stop m) or None) a yield decision as well);
 - `plan_from_contours(contours, command, speed=...)`: contours from anywhere (labels, tests);
 - `plan_from_polygons(polygons, command, speed=...)`: ground polygons (ego frame) directly.
 
@@ -21,6 +22,13 @@ features, and every candidate corridor ends before the first footprint along its
 the mask covers (`PlannerConfig.obstacle_stop`; `plan_from_contours(..., obstacle_mask=)` takes a
 mask from anywhere). `Candidate.features["obstacle_stop_m"]` and `Plan.info["obstacle_stop_m"]`
 (the chosen one's) say where; timings["obstacles"] what it cost.
+
+Yield stop line (`corridor_planner.yield_stop`): when the checkpoint has a yield head
+(perception.yield_head), `plan()` in the intersection context also gets its decision from the same
+image features, the ego's speed and the command: above its threshold the chosen corridor ends at
+the head's stop line, unless the car can no longer stop there (committed; `PlannerConfig.
+yield_stop`). `Plan.info["yield"]` says what it decided ({prob, stop_m, decision}), `Plan.info[
+"external_stop_m"]` the stop line applied (also a caller's `stop_line_m`).
 
 Two options, off by default (measured worse in closed loop; see the README): `PlannerConfig.
 ground_memory` (corridor_planner.ground_memory: the blind-zone fill leaves out ground an earlier
@@ -58,7 +66,7 @@ from corridor_planner.mpc import MPC, MPCConfig, MPCResult, footprint_violation,
 from corridor_planner.obstacle_stop import ObstacleStopConfig, obstacle_stop_lengths
 from corridor_planner.obstacle_tracks import (ObstacleTrackConfig, ObstacleTracker, crossing_stop_lengths,
                                               detect_obstacles)
-from corridor_planner.yield_stop import YieldStopConfig, yield_stop_line
+from corridor_planner.yield_stop import YieldGate, YieldStopConfig
 from perception.camera import CameraRig, default_rig
 from perception.commands import COMMANDS, command_id
 from perception.contour import N_POINTS
@@ -298,6 +306,7 @@ class CorridorPlanner:
         self._lane_change: tuple[str, np.ndarray, bool] | None = None  # (command, pose since its start, done)
         self.ground_memory = GroundMemory(config.ground_memory)
         self.tracker = ObstacleTracker(config.obstacle_tracks)
+        self.yield_gate = YieldGate(config.yield_stop)
 
     # ---- the model ------------------------------------------------------------------------------
     def _adopt_policy_rig(self):
@@ -400,6 +409,7 @@ class CorridorPlanner:
         self._lane_change = None
         self.ground_memory.reset()
         self.tracker.reset()
+        self.yield_gate.reset()
 
     # ---- validation ---------------------------------------------------------------------------
     def validate_image(self, image) -> np.ndarray:
@@ -479,7 +489,7 @@ class CorridorPlanner:
             thr = self.cfg.yield_stop.threshold
             if thr is None:
                 thr = pol.yield_head.config.threshold if pol is not None and getattr(pol, "yield_head", None) else 0.5
-            line, why = yield_stop_line(yld[0], yld[1], float(speed), self.cfg.yield_stop, float(thr))
+            line, why = self.yield_gate.step(yld[0], yld[1], float(speed), float(thr))
             decision = {"prob": float(yld[0]), "stop_m": float(yld[1]), "decision": why}
             if line is not None:
                 stop_line_m = line if stop_line_m is None else min(float(stop_line_m), line)

@@ -8,8 +8,13 @@ arc length from the ego's centre along the route). When the probability exceeds 
 the chosen corridor ends there (CorridorPlanner's `stop_line_m`), whichever corridor is driven.
 
 Commitment, as in the gap checks: a stop line the car can no longer reach with `commit_decel`
-(its front bumper would need more than that to stop before it) is ignored. A car that is already
-in the crossing goes on through rather than braking to a halt in it.
+(its front bumper would need more than that to stop before it, `overshoot_m` past it allowed) is
+ignored. A car that is already in the crossing goes on through rather than braking to a halt in it.
+
+Resuming (`YieldGate`, one per planner): a car that waits at the line starts again only after
+`resume_frames` calls in a row with the probability under `resume_threshold`. One image shows no
+speeds, so the decision flickers while cross traffic passes; a car that starts on one flicker
+creeps over the line and is committed before the next.
 
 Frames and units: ego frame, metres, m/s.
 """
@@ -19,7 +24,7 @@ from dataclasses import asdict, dataclass
 
 from perception.labels import EGO_LENGTH
 
-__all__ = ["YieldStopConfig", "yield_stop_line"]
+__all__ = ["YieldGate", "YieldStopConfig", "yield_stop_line"]
 
 
 @dataclass(frozen=True)
@@ -28,6 +33,14 @@ class YieldStopConfig:
     threshold: float | None = None  # yield above this probability (None: the head's own)
     contexts: tuple[str, ...] = ("intersection",)  # planner contexts in which it applies
     commit_decel: float = 4.5  # m/s^2: a stop line that needs more than this is ignored (committed)
+    overshoot_m: float = 1.0  # ... stopping this far past the line still counts as stopping before it
+    # a waiting car (speed < standstill_mps) goes again after resume_frames calls in a row with the
+    # probability below resume_threshold (None: the yield threshold; 1: no hysteresis)
+    # (0.35 and 2: with the shipped head on seeds 9000-9019 5 collisions, 49 successes of 60 junction
+    # episodes; no hysteresis 10 / 48, 0.2 and 3 calls 5 / 43; the README's Closed loop)
+    resume_threshold: float | None = 0.35
+    resume_frames: int = 2
+    standstill_mps: float = 0.5
     vehicle_length_m: float = EGO_LENGTH
 
     def to_dict(self) -> dict:
@@ -41,8 +54,42 @@ def yield_stop_line(prob: float, stop_m: float, speed: float, cfg: YieldStopConf
     "committed")."""
     if not prob > threshold:
         return None, "go"
-    room = float(stop_m) - cfg.vehicle_length_m / 2
+    room = float(stop_m) - cfg.vehicle_length_m / 2 + cfg.overshoot_m
     v = max(float(speed), 0.0)
     if v * v > 2.0 * cfg.commit_decel * max(room, 0.0) and v > 0.5:
         return None, "committed"
     return max(float(stop_m), 0.0), "yield"
+
+
+class YieldGate:
+    """yield_stop_line with the resume hysteresis (see the module docstring); one per planner,
+    reset with it."""
+
+    def __init__(self, cfg: YieldStopConfig):
+        self.cfg = cfg
+        self.reset()
+
+    def reset(self) -> None:
+        self.waiting = False
+        self.calm = 0  # calls in a row under the resume threshold while waiting
+        self.last_stop_m: float | None = None
+
+    def step(self, prob: float, stop_m: float, speed: float, threshold: float) -> tuple[float | None, str]:
+        """-> (stop line (front-bumper arc length, m) or None, why: go, yield, committed, hold)."""
+        cfg = self.cfg
+        line, why = yield_stop_line(prob, stop_m, speed, cfg, threshold)
+        if why == "yield":
+            self.calm = 0
+            self.waiting = float(speed) < cfg.standstill_mps or self.waiting
+            self.last_stop_m = line
+            return line, why
+        if why == "committed":
+            self.waiting, self.calm = False, 0
+            return None, why
+        if self.waiting and float(speed) < cfg.standstill_mps:
+            resume = threshold if cfg.resume_threshold is None else float(cfg.resume_threshold)
+            self.calm = self.calm + 1 if prob < resume else 0
+            if self.calm < max(int(cfg.resume_frames), 1):
+                return max(float(stop_m), 0.0), "hold"
+        self.waiting, self.calm = False, 0
+        return None, why

@@ -54,6 +54,7 @@ class YieldHeadConfig:
     dropout: float = 0.2
     feature_hw: tuple[int, int] = (12, 48)  # the stride-8 map's size (the image's / 8)
     speed_scale_mps: float = 10.0
+    use_speed: bool = True  # False: the ego's speed is not an input (the image and the command only)
     stop_scale_m: float = 10.0
     threshold: float = 0.5  # probability above which the ego yields (the planner's default)
 
@@ -83,6 +84,8 @@ class YieldHead(nn.Module):
         z = self.conv(f8).flatten(1)
         onehot = F.one_hot(command.long().clamp(0, len(COMMANDS) - 1), len(COMMANDS)).to(z.dtype)
         v = (speed.to(z.dtype) / self.config.speed_scale_mps)[:, None]
+        if not self.config.use_speed:
+            v = torch.zeros_like(v)
         o = self.mlp(torch.cat([z, onehot, v], 1))
         return o[:, 0], F.softplus(o[:, 1]) * self.config.stop_scale_m
 
@@ -326,9 +329,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--lr", type=float, default=YieldTrainConfig.lr)
     ap.add_argument("--seed", type=int, default=YieldTrainConfig.seed)
     ap.add_argument("--threads", type=int, default=YieldTrainConfig.threads)
+    ap.add_argument("--no-speed", action="store_true", help="the head does not see the ego's speed")
     ap.add_argument("--no-progress", action="store_true")
     a = ap.parse_args(argv)
-    cfg = YieldTrainConfig(iters=a.iters, batch=a.batch, lr=a.lr, seed=a.seed, threads=a.threads)
+    cfg = YieldTrainConfig(iters=a.iters, batch=a.batch, lr=a.lr, seed=a.seed, threads=a.threads,
+                           head=YieldHeadConfig(use_speed=not a.no_speed))
     res = train_yield_head(a.checkpoint, a.data, a.out, cfg, progress=not a.no_progress)
     print(json.dumps(res["val"]))
     return 0

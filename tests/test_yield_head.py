@@ -61,11 +61,31 @@ CFG = YieldTrainConfig(iters=150, batch=32, lr=3e-3, val_interval=75, ckpt_inter
 
 
 @pytest.fixture(scope="module")
-def head_run(yield_data, tmp_path_factory):
+def plain_checkpoint(tmp_path_factory):
+    """The shipped checkpoint without its yield head."""
+    from perception.checkpoint import save_checkpoint
+
+    w, cfg, extra = load_checkpoint(DEFAULT_CHECKPOINT)
+    cfg.pop("yield_head", None)
+    out = tmp_path_factory.mktemp("plain_y") / "ck"
+    save_checkpoint(out, w, cfg, {k: v for k, v in extra.items() if not k.startswith("yield_head.")})
+    return out
+
+
+@pytest.fixture(scope="module")
+def head_run(yield_data, tmp_path_factory, plain_checkpoint):
     out = tmp_path_factory.mktemp("yh") / "run"
     torch.manual_seed(0)
-    res = train_yield_head(str(DEFAULT_CHECKPOINT), [str(yield_data)], str(out), CFG, progress=False)
+    res = train_yield_head(str(plain_checkpoint), [str(yield_data)], str(out), CFG, progress=False)
     return out, res
+
+
+def test_the_shipped_checkpoint_carries_a_yield_head():
+    pol = ContourDiffPolicy.from_checkpoint(DEFAULT_CHECKPOINT)
+    assert pol.has_yield_head and pol.has_obstacle_head and pol.yield_head.config.threshold == 0.5
+    y = pol.meta["yield_head"]
+    assert y["val"]["step"] == y["train"]["iters"] and y["val"]["val_balanced_accuracy"] > 0.85
+    assert y["frames_train"] > 10000
 
 
 def test_the_head_learns_a_decision_the_image_shows(head_run):
@@ -80,9 +100,9 @@ def test_the_head_learns_a_decision_the_image_shows(head_run):
     assert rows[0].startswith("step,loss,val_accuracy") and len(rows) == 3
 
 
-def test_resume_after_kill_gives_the_same_head(head_run, yield_data, tmp_path):
+def test_resume_after_kill_gives_the_same_head(head_run, yield_data, tmp_path, plain_checkpoint):
     out, _ = head_run
-    src = str(DEFAULT_CHECKPOINT)
+    src = str(plain_checkpoint)
     assert train_yield_head(src, [str(yield_data)], str(tmp_path / "b"), CFG, progress=False, stop_at=75) is None
     assert not (tmp_path / "b" / "checkpoint").exists()
     train_yield_head(src, [str(yield_data)], str(tmp_path / "b"), CFG, progress=False)
@@ -96,12 +116,12 @@ def test_resume_after_kill_gives_the_same_head(head_run, yield_data, tmp_path):
         train_yield_head(src, [str(yield_data)], str(out), YieldTrainConfig(iters=7), progress=False)
 
 
-def test_a_checkpoint_with_a_yield_head_samples_the_same_corridors(head_run, yield_data):
+def test_a_checkpoint_with_a_yield_head_samples_the_same_corridors(head_run, yield_data, plain_checkpoint):
     out, _ = head_run
-    plain = ContourDiffPolicy.from_checkpoint(DEFAULT_CHECKPOINT)
+    plain = ContourDiffPolicy.from_checkpoint(plain_checkpoint)
     withh = ContourDiffPolicy.from_checkpoint(out / "checkpoint")
     assert withh.has_yield_head and not plain.has_yield_head and withh.has_obstacle_head
-    w0, _, e0 = load_checkpoint(DEFAULT_CHECKPOINT)
+    w0, _, e0 = load_checkpoint(plain_checkpoint)
     w1, _, e1 = load_checkpoint(out / "checkpoint")
     for k in w0:
         assert torch.equal(w0[k], w1[k])
@@ -148,10 +168,47 @@ def test_the_planner_waits_where_the_head_says_at_a_junction_only(head_run, yiel
 
 
 def test_yield_stop_line_commits_once_the_line_is_out_of_reach():
-    cfg = YieldStopConfig()  # commit_decel 4.5 m/s^2, car 5 m long
+    cfg = YieldStopConfig(overshoot_m=0.0)  # commit_decel 4.5 m/s^2, car 5 m long
     assert yield_stop_line(0.4, 10.0, 5.0, cfg, 0.5) == (None, "go")
     assert yield_stop_line(0.9, 10.0, 5.0, cfg, 0.5) == (10.0, "yield")  # needs 25 / 15 = 1.7 m/s^2
     # 10 m/s needs 100 / (2 * 7.5) = 6.7 m/s^2 before a line 10 m ahead: committed
     assert yield_stop_line(0.9, 10.0, 10.0, cfg, 0.5) == (None, "committed")
     # at walking pace at (or just past) the line it holds
     assert yield_stop_line(0.9, 2.3, 0.4, cfg, 0.5) == (2.3, "yield")
+
+
+def test_bench_yield_head_scores_every_junction_frame(head_run, yield_data, plain_checkpoint):
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location(
+        "bench_yield_head", Path(__file__).resolve().parents[1] / "benchmarks" / "bench_yield_head.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    out, _ = head_run
+    res = mod.bench([str(yield_data)], str(out / "checkpoint"))
+    assert res["all"]["frames"] == 6 * 24 and set(res["per_command"]) == {"turn_left"}
+    assert res["all"]["balanced_accuracy"] >= 0.95 and res["all"]["stop_mae_m"] < 1.5
+    assert res["threshold"] == 0.5
+    json.dumps(res)
+    with pytest.raises(ValueError, match="no yield head"):
+        mod.bench([str(yield_data)], str(plain_checkpoint))
+
+
+def test_a_waiting_car_resumes_only_after_calm_calls_in_a_row():
+    from corridor_planner.yield_stop import YieldGate
+
+    g = YieldGate(YieldStopConfig(resume_threshold=0.2, resume_frames=3))
+    assert YieldStopConfig().resume_threshold == 0.35 and YieldStopConfig().resume_frames == 2
+    assert g.step(0.9, 3.0, 0.0, 0.5) == (3.0, "yield") and g.waiting
+    # a flicker under the yield threshold but above the resume threshold holds the car
+    assert g.step(0.4, 3.1, 0.0, 0.5) == (3.1, "hold")
+    assert g.step(0.1, 3.1, 0.0, 0.5) == (3.1, "hold")
+    assert g.step(0.1, 3.1, 0.0, 0.5) == (3.1, "hold")
+    assert g.step(0.1, 3.1, 0.0, 0.5) == (None, "go") and not g.waiting  # the third calm call in a row
+    # a moving car that was never stopped by the head goes at once
+    g.reset()
+    assert g.step(0.4, 12.0, 6.0, 0.5) == (None, "go")
+    # overshoot: at 1.5 m/s with the line 0.1 m ahead it stops within 0.25 m: held with 1 m allowed
+    assert yield_stop_line(0.9, 2.6, 1.5, YieldStopConfig(overshoot_m=0.0), 0.5)[1] == "committed"
+    assert yield_stop_line(0.9, 2.6, 1.5, YieldStopConfig(overshoot_m=1.0), 0.5) == (2.6, "yield")

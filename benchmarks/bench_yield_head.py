@@ -1,0 +1,73 @@
+"""The yield head against its labels on held-out driving logs: one JSON object.
+
+    python benchmarks/bench_yield_head.py --data DIR [DIR ...] [--checkpoint CKPT] [--threshold P]
+
+Every junction-command frame of an intersection scene with a `yield_stop_m` label (written by
+`closed_loop.collect` / `closed_loop.dagger`: the oracle gap check's stop line, NaN: go) is scored:
+accuracy, precision, recall and balanced accuracy of "wait" (probability > threshold), the mean
+absolute error of the stop distance on the frames that should wait, and the same per command.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from perception.commands import COMMANDS  # noqa: E402
+from perception.policy import DEFAULT_CHECKPOINT, ContourDiffPolicy  # noqa: E402
+from perception.yield_head import YieldTrainConfig, _episodes, decision_scores  # noqa: E402
+
+
+def bench(data_dirs, checkpoint=None, threshold: float | None = None, batch: int = 64) -> dict:
+    pol = ContourDiffPolicy.from_checkpoint(checkpoint or DEFAULT_CHECKPOINT)
+    if not pol.has_yield_head:
+        raise ValueError(f"{checkpoint or DEFAULT_CHECKPOINT} has no yield head")
+    thr = float(pol.yield_head.config.threshold if threshold is None else threshold)
+    # every episode is scored: a split with no validation episodes
+    cfg = YieldTrainConfig(val_every_nth_episode=10 ** 9)
+    probs, stops, targets, cmds = [], [], [], []
+    for _, img, cmd, speed, stop in _episodes(data_dirs, cfg):
+        for i in range(0, len(img), batch):
+            p, s = pol.predict_yield(img[i:i + batch], [int(c) for c in cmd[i:i + batch]], speed[i:i + batch])
+            probs.append(p)
+            stops.append(s)
+        targets.append(stop)
+        cmds.append(cmd)
+    if not probs:
+        raise ValueError("no junction frames with yield labels in the data")
+    p, s, t, c = (np.concatenate(x) for x in (probs, stops, targets, cmds))
+    y = np.isfinite(t)
+
+    def scores(m):
+        out = decision_scores(p[m], y[m], thr)
+        out["frames"] = int(m.sum())
+        out["stop_mae_m"] = float(np.mean(np.abs(s[m & y] - t[m & y]))) if (m & y).any() else float("nan")
+        return out
+
+    res = {"checkpoint": str(checkpoint or DEFAULT_CHECKPOINT), "data": [str(d) for d in data_dirs], "threshold": thr,
+           "all": scores(np.ones(len(p), bool)),
+           "per_command": {COMMANDS[k]: scores(c == k) for k in sorted(set(c.tolist()))},
+           "head": pol.meta.get("yield_head", {}).get("config")}
+    return res
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--data", nargs="+", required=True)
+    ap.add_argument("--checkpoint", default=None)
+    ap.add_argument("--threshold", type=float, default=None)
+    ap.add_argument("--threads", type=int, default=2)
+    a = ap.parse_args(argv)
+    torch.set_num_threads(a.threads)
+    print(json.dumps(bench(a.data, a.checkpoint, a.threshold), indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
