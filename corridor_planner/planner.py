@@ -387,11 +387,19 @@ class CorridorPlanner:
                 torch.set_num_threads(threads)
         return np.concatenate(out, 0)
 
-    def yield_threshold(self, policy) -> float:
+    def yield_threshold(self, policy=None) -> float:
         """The probability above which the yield head's decision is "wait": the planner's
-        `yield_stop.threshold`, else the head's own."""
+        `yield_stop.threshold`, else the head's own (the default head's when the decision comes
+        from a corridor source)."""
         t = self.cfg.yield_stop.threshold
-        return float(policy.yield_head.config.threshold if t is None else t)
+        if t is not None:
+            return float(t)
+        head = getattr(policy, "yield_head", None)
+        if head is None:
+            from perception.yield_head import YieldHeadConfig
+
+            return float(YieldHeadConfig.threshold)
+        return float(head.config.threshold)
 
     def obstacle_threshold(self, policy) -> float:
         """The probability above which the obstacle head's pixels are obstacles: the planner's
@@ -485,11 +493,7 @@ class CorridorPlanner:
         self._frame += 1
         decision = None
         if yld is not None and self.cfg.yield_stop.enabled and context in self.cfg.yield_stop.contexts:
-            pol = self.policy
-            thr = self.cfg.yield_stop.threshold
-            if thr is None:
-                thr = pol.yield_head.config.threshold if pol is not None and getattr(pol, "yield_head", None) else 0.5
-            line, why = self.yield_gate.step(yld[0], yld[1], float(speed), float(thr))
+            line, why = self.yield_gate.step(yld[0], yld[1], float(speed), self.yield_threshold(self.policy))
             decision = {"prob": float(yld[0]), "stop_m": float(yld[1]), "decision": why}
             if line is not None:
                 stop_line_m = line if stop_line_m is None else min(float(stop_line_m), line)
@@ -744,12 +748,10 @@ class CorridorPlanner:
             crossing = crossing_stop_lengths([cor], moving, cfg.obstacle_tracks)[0]
             if crossing is not None and crossing < cor.usable_length:
                 cor = capped(cor, crossing)
-        external = None
         if cor is not None and stop_line_m is not None:
-            # the MPC keeps its front bumper stop_margin_m before usable_length
-            external = stop_line_m + cfg.mpc.stop_margin_m
-            if external < cor.usable_length:
-                cor = capped(cor, external)
+            cap = stop_line_m + cfg.mpc.stop_margin_m  # the MPC keeps its bumper stop_margin_m before usable_length
+            if cap < cor.usable_length:
+                cor = capped(cor, cap)
         if cor is None:
             # no corridor at all: brake (the MPC's fallback), checked against the best candidate if any
             res = self.mpc._brake(np.array([0.0, 0.0, 0.0, v_plan]), self._u_prev, None, "no_corridor", t1)

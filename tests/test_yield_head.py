@@ -212,3 +212,16 @@ def test_a_waiting_car_resumes_only_after_calm_calls_in_a_row():
     # overshoot: at 1.5 m/s with the line 0.1 m ahead it stops within 0.25 m: held with 1 m allowed
     assert yield_stop_line(0.9, 2.6, 1.5, YieldStopConfig(overshoot_m=0.0), 0.5)[1] == "committed"
     assert yield_stop_line(0.9, 2.6, 1.5, YieldStopConfig(overshoot_m=1.0), 0.5) == (2.6, "yield")
+
+
+def test_yield_sources_on_the_command_line():
+    from closed_loop.planners import ContourDiffPlanner
+    from closed_loop.run import contourdiff_options
+
+    assert "yield_source" not in contourdiff_options("contourdiff", None, None, False, "none")
+    assert contourdiff_options("contourdiff", None, None, False, "oracle")["yield_source"] == "oracle"
+    assert contourdiff_options("oracle", None, None, False, "oracle") == {}  # other planners take none
+    with pytest.raises(ValueError, match="yield-source"):
+        contourdiff_options("contourdiff", None, None, False, "psychic")
+    with pytest.raises(ValueError, match="yield_source"):
+        ContourDiffPlanner(yield_source="psychic")
