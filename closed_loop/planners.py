@@ -387,7 +387,7 @@ class ContourDiffPlanner(_MPCPlanner):
         speed = float(self.env.unwrapped.vehicle.speed)
         r = self.policy.predict(image, command, k=self.k, sampler=self.sampler, steps=self.steps,
                                 templates=self.templates, seed=seed, return_obstacles=want,
-                                yield_speed=speed if want_y and not self.templates else None)
+                                yield_speed=speed if want_y else None)
         r = r if isinstance(r, tuple) else (r,)
         self.last_contours = r[0][0]
         if not (want or want_y):
@@ -395,7 +395,7 @@ class ContourDiffPlanner(_MPCPlanner):
         mask = r[1][0] > self.cp.obstacle_threshold(self.policy) if want else None
         yld = None
         if want_y:
-            p, st = r[-1] if not self.templates else self.policy.predict_yield(image, command, speed)
+            p, st = r[-1]
             yld = (float(p[0]), float(st[0]))
         return r[0][0], mask, yld
 

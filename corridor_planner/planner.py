@@ -272,6 +272,17 @@ class Plan:
         return to_highway_env_action(a, d, acceleration_range, steering_range)
 
 
+def _finite(value, name: str, unit: str) -> float:
+    """value as a finite float, else a ValueError naming `name` and its unit."""
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a number ({unit}), got {value!r}") from None
+    if not math.isfinite(v):
+        raise ValueError(f"{name} must be finite ({unit}), got {v}")
+    return v
+
+
 def _ms(t0: float) -> float:
     return (time.perf_counter() - t0) * 1e3
 
@@ -437,12 +448,7 @@ class CorridorPlanner:
         return image
 
     def validate_speed(self, speed, name: str = "speed") -> float:
-        try:
-            v = float(speed)
-        except (TypeError, ValueError):
-            raise ValueError(f"{name} must be a number (m/s), got {speed!r}") from None
-        if not math.isfinite(v):
-            raise ValueError(f"{name} must be finite (m/s), got {v}")
+        v = _finite(speed, name, "m/s")
         if abs(v) > self.cfg.max_speed_mps:
             raise ValueError(f"{name} {v} m/s is outside +-{self.cfg.max_speed_mps} m/s")
         return v
@@ -656,12 +662,7 @@ class CorridorPlanner:
         the caller's stop line (see plan_from_contours)."""
         cfg = self.cfg
         if stop_line_m is not None:
-            try:
-                stop_line_m = float(stop_line_m)
-            except (TypeError, ValueError):
-                raise ValueError(f"stop_line_m must be a number (m) or None, got {stop_line_m!r}") from None
-            if not math.isfinite(stop_line_m):
-                raise ValueError(f"stop_line_m must be finite (m) or None, got {stop_line_m}")
+            stop_line_m = _finite(stop_line_m, "stop_line_m", "m")
         ccfg = cfg.corridor if repair_width is None else replace(cfg.corridor, repair_width=bool(repair_width))
         if cfg.repair_px > 0.0:
             f = max(c.intrinsics.fx for c in self.rig.cameras)

@@ -43,6 +43,26 @@ def save_checkpoint(folder: str | os.PathLike, weights: dict[str, torch.Tensor],
     atomic_write_json(folder / "config.json", config)
 
 
+def save_checkpoint_with_head(src: str | os.PathLike, out: str | os.PathLike, prefix: str, key: str,
+                              head_state: dict[str, torch.Tensor], record: dict) -> None:
+    """Write `out` = checkpoint `src` with a head added: its tensors as extra `prefix + name` (those of
+    an earlier head under that prefix replaced), `record` as config.json[key]; any other file of
+    `src` (a README) is copied along. The trained heads on frozen features (perception.obstacles,
+    perception.yield_head) are stored this way."""
+    import shutil
+
+    src, out = Path(src), Path(out)
+    weights, config, extra = load_checkpoint(src)
+    extra = {k: v for k, v in extra.items() if not k.startswith(prefix)}
+    extra.update({prefix + k: v for k, v in head_state.items()})
+    config = dict(config)
+    config[key] = record
+    save_checkpoint(out, weights, config, extra)
+    for f in src.iterdir():
+        if f.is_file() and f.name not in ("config.json", "model.safetensors") and not (out / f.name).exists():
+            shutil.copy2(f, out / f.name)
+
+
 def load_checkpoint(folder: str | os.PathLike) -> tuple[dict[str, torch.Tensor], dict, dict[str, torch.Tensor]]:
     """-> (weights, config, extra tensors)."""
     folder = Path(folder)

@@ -85,6 +85,12 @@ def relabel_frame(z, j: int, rig, dt: float, label_cfg):
     return make_label(rig, fut, z["obstacle_footprint"][j, :n], z["obstacle_mask"][j], dt, label_cfg, others)
 
 
+def validation_episodes(n_files: int, every: int) -> set[int]:
+    """The episode indices (0..n_files-1, sorted file order) held out for validation: e with
+    e % every == every - 1, or the last one when no index is (and there are at least two)."""
+    return {e for e in range(n_files) if e % every == every - 1} or ({n_files - 1} if n_files >= 2 else set())
+
+
 def manifest_hash(data_dir: str | os.PathLike) -> str:
     """SHA-256 of the dataset's manifest.json (checkpoints record it)."""
     return hashlib.sha256((Path(data_dir) / MANIFEST).read_bytes()).hexdigest()

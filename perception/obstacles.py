@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import shutil
 import sys
 import time
 from dataclasses import asdict, dataclass, field
@@ -126,14 +125,13 @@ class ObstacleTrainConfig:
 
 def _frames(data_dirs, cfg: ObstacleTrainConfig):
     """Yield (split, images (T, H, W, 3) uint8, obstacle masks (T, H, W) bool) per episode."""
-    from perception.data import EPISODE_GLOB
+    from perception.data import EPISODE_GLOB, validation_episodes
 
     for d in data_dirs:
         files = sorted(Path(d).glob(EPISODE_GLOB))
         if not files:
             raise FileNotFoundError(f"no episode files in {d}")
-        n = cfg.val_every_nth_episode
-        val = {e for e in range(len(files)) if e % n == n - 1} or ({len(files) - 1} if len(files) >= 2 else set())
+        val = validation_episodes(len(files), cfg.val_every_nth_episode)
         for e, f in enumerate(files):
             with np.load(f, allow_pickle=False) as z:
                 img, om = z["image"][::cfg.frame_stride], z["obstacle_mask"][::cfg.frame_stride]
@@ -195,7 +193,7 @@ def train_obstacle_head(checkpoint: str | None, data_dirs, out: str, cfg: Obstac
     out/checkpoint (the checkpoint's files plus the head) and return its config["obstacle_head"].
     Resumes from out/state.* when present. stop_at: stop after that step with the state saved and
     no checkpoint written, returning None (what a kill leaves; tests)."""
-    from perception.checkpoint import load_checkpoint, load_tensors, save_checkpoint, save_tensors
+    from perception.checkpoint import load_tensors, save_checkpoint_with_head, save_tensors
     from perception.data import atomic_write_json
     from perception.policy import DEFAULT_CHECKPOINT, ContourDiffPolicy
     from perception.train import append_metrics_row
@@ -274,19 +272,10 @@ def train_obstacle_head(checkpoint: str | None, data_dirs, out: str, cfg: Obstac
             return None
     bar.close()
     head.eval()
-    weights, config, extra = load_checkpoint(src)
-    extra = {k: v for k, v in extra.items() if not k.startswith(PREFIX)}
-    extra.update({PREFIX + k: v for k, v in head.state_dict().items()})
-    config = dict(config)
-    config["obstacle_head"] = {"config": cfg.head.to_dict(), "train": cfg.to_dict(), "data": dirs,
-                               "frames_train": int(n), "frames_val": int(len(data["val"]["f8"])),
-                               "val": last, "source_checkpoint": str(src)}
-    ck = run / "checkpoint"
-    save_checkpoint(ck, weights, config, extra)
-    for f in src.iterdir():  # anything else the checkpoint folder holds (a README) travels along
-        if f.is_file() and f.name not in ("config.json", "model.safetensors") and not (ck / f.name).exists():
-            shutil.copy2(f, ck / f.name)
-    return config["obstacle_head"]
+    record = {"config": cfg.head.to_dict(), "train": cfg.to_dict(), "data": dirs, "frames_train": int(n),
+              "frames_val": int(len(data["val"]["f8"])), "val": last, "source_checkpoint": str(src)}
+    save_checkpoint_with_head(src, run / "checkpoint", PREFIX, "obstacle_head", head.state_dict(), record)
+    return record
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -8,6 +8,18 @@ os.environ.setdefault("OMP_NUM_THREADS", "2")
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 
 
+def shipped_checkpoint_without(out: Path, key: str) -> Path:
+    """A copy of the shipped ContourDiff checkpoint at `out` without the head stored under
+    config.json[key] and the extra tensors `key.*` (the training tests of the heads start from it)."""
+    from perception.checkpoint import load_checkpoint, save_checkpoint
+    from perception.policy import DEFAULT_CHECKPOINT
+
+    w, cfg, extra = load_checkpoint(DEFAULT_CHECKPOINT)
+    cfg.pop(key, None)
+    save_checkpoint(out, w, cfg, {k: v for k, v in extra.items() if not k.startswith(key + ".")})
+    return out
+
+
 @pytest.fixture(scope="session")
 def shared_dir() -> Path:
     if not SHARED.exists():

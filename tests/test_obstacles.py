@@ -5,6 +5,7 @@ import json
 import numpy as np
 import pytest
 import torch
+from conftest import shipped_checkpoint_without
 
 from perception.checkpoint import load_checkpoint
 from perception.obstacles import ObstacleTrainConfig, mask_scores, train_obstacle_head
@@ -29,13 +30,7 @@ CFG = ObstacleTrainConfig(iters=6, batch=8, val_interval=3, ckpt_interval=3, fra
 @pytest.fixture(scope="module")
 def plain_checkpoint(tmp_path_factory):
     """The shipped checkpoint without its obstacle head."""
-    from perception.checkpoint import save_checkpoint
-
-    w, cfg, extra = load_checkpoint(DEFAULT_CHECKPOINT)
-    cfg.pop("obstacle_head", None)
-    out = tmp_path_factory.mktemp("plain") / "ck"
-    save_checkpoint(out, w, cfg, {k: v for k, v in extra.items() if not k.startswith("obstacle_head.")})
-    return out
+    return shipped_checkpoint_without(tmp_path_factory.mktemp("plain") / "ck", "obstacle_head")
 
 
 @pytest.fixture(scope="module")

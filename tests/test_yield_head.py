@@ -6,6 +6,7 @@ import json
 import numpy as np
 import pytest
 import torch
+from conftest import shipped_checkpoint_without
 
 from corridor_planner.yield_stop import YieldStopConfig, yield_stop_line
 from perception.checkpoint import load_checkpoint
@@ -63,13 +64,7 @@ CFG = YieldTrainConfig(iters=150, batch=32, lr=3e-3, val_interval=75, ckpt_inter
 @pytest.fixture(scope="module")
 def plain_checkpoint(tmp_path_factory):
     """The shipped checkpoint without its yield head."""
-    from perception.checkpoint import save_checkpoint
-
-    w, cfg, extra = load_checkpoint(DEFAULT_CHECKPOINT)
-    cfg.pop("yield_head", None)
-    out = tmp_path_factory.mktemp("plain_y") / "ck"
-    save_checkpoint(out, w, cfg, {k: v for k, v in extra.items() if not k.startswith("yield_head.")})
-    return out
+    return shipped_checkpoint_without(tmp_path_factory.mktemp("plain_y") / "ck", "yield_head")
 
 
 @pytest.fixture(scope="module")
