@@ -5,7 +5,12 @@ one action outside the simulator, reusing highway-env's planning code through a 
 ``IDMVehicle`` that is never added to the road and whose state is copied from the real ego:
 
 - route planning: ``ControlledVehicle.plan_route_to`` / ``follow_road`` on the road network;
-- lateral: ``ControlledVehicle.steering_control`` towards the route's (or target) lane;
+- lateral: ``ControlledVehicle.steering_control``'s cascade (lateral offset -> heading -> heading
+  rate -> steering) towards the route's (or target) lane, plus a curvature feedforward
+  (``ExpertConfig.curvature_feedforward``, `Expert.steering`): highway-env's controller compares
+  the body heading with the lane heading, but on a curve the body of its bicycle points
+  asin(L/2 * kappa) outside the direction of travel, so the plain controller settles ~0.7 m
+  inside the lane centre on the intersection's right turn (radius 9 m, 6 m/s);
 - longitudinal: the IDM of ``IDMVehicle`` (``acceleration`` and ``desired_gap``) against the
   nearest vehicle whose footprint is in the ego's corridor ahead along its path (not only on its
   current lane segment; crossing and crashed vehicles count), towards a cruise speed capped by
@@ -102,6 +107,10 @@ class ExpertConfig:
     escape_acceleration: float = 3.0  # tried when braking does not avoid a predicted collision [m/s^2]
     escape_horizon: float = 3.0  # horizon over which braking and escaping are compared [s]
     emergency_inflation: float = 0.6  # added to length and width of both boxes [m]
+    # Steering: add the lane curvature's slip angle and yaw rate to highway-env's cascade, so the
+    # ego tracks the lane centre in curves (False: highway-env's steering_control alone, the
+    # expert of the data before session 16, which cut right turns by ~0.7 m)
+    curvature_feedforward: bool = True
 
 
 def scenario_of_env(env: gym.Env) -> ScenarioConfig:
@@ -120,6 +129,13 @@ def _lane_curvature(lane: AbstractLane) -> float:
     if isinstance(lane, StraightLane):
         return 0.0
     return 0.0  # other lane types are not used by the scenarios
+
+
+def _signed_curvature(lane: AbstractLane) -> float:
+    """d(heading)/ds of the lane centre [1/m], sim frame (positive: heading increases)."""
+    if isinstance(lane, CircularLane):
+        return float(lane.direction) / lane.radius
+    return 0.0
 
 
 def _lane_points(lane: AbstractLane, s: np.ndarray) -> np.ndarray:
@@ -320,6 +336,7 @@ class Expert:
                 raise ValueError(f"{self.command}: no lane {self.target_lane_id} beside lane {ego.lane_index}")
         self.committed = False
         self.state = "init"
+        self._steer_lane = None  # the lane `steering` follows (see there)
         self.stop_m: float | None = None
         self.debug: dict = {}
         self._last_leader: Vehicle | None = None
@@ -598,7 +615,7 @@ class Expert:
             elif blocker is not None and (side == "front" or blocker.speed > e.speed):
                 speed_bias = max(blocker.speed - c.gap_seek_speed_offset, 0.0)
 
-        steering = g.steering_control(g.target_lane_index)
+        steering = self.steering(g.target_lane_index)
 
         # Longitudinal: IDM along the target path (and the current lane during a lane change).
         pts, sig, kap = self.paths.path(g.position, self._ego_lanes(), c.path_length)
@@ -621,6 +638,45 @@ class Expert:
 
         acc = self._safety_filter(pts, sig, others, float(np.clip(acc, *self.acc_range)))
         return self._finish(acc, steering)
+
+    def steering(self, lane_index) -> float:
+        """Steering angle [rad, highway-env's sign] that follows the centre of ``lane_index``.
+
+        highway-env's cascade (``ControlledVehicle.steering_control``): the lateral offset gives a
+        heading command, the heading error a heading-rate command, the rate the slip angle
+        beta = asin(L/2 * rate / v) and the steering atan(2 tan beta). With
+        ``curvature_feedforward`` the lane's signed curvature kappa at the ego adds what a car
+        on the centre line needs: the yaw rate v * kappa, and a body heading asin(L/2 * kappa)
+        behind the lane's (the bicycle's centre moves at heading + beta). On a circle of the lane
+        the feedback terms are then zero at zero offset. Without it (highway-env's own), the
+        heading error must supply the yaw rate, and it comes from a lateral offset towards the
+        inside of the curve. The feedback uses the lane heading at the ego (no pursuit lookahead:
+        with the feedforward it would only push the car outward)."""
+        c, g = self.cfg, self.ghost
+        if not c.curvature_feedforward:
+            self._steer_lane = tuple(lane_index)
+            return float(g.steering_control(lane_index))
+        net = self.road.network
+        index = tuple(lane_index)
+        lane = net.get_lane(index)
+        s, lat = lane.local_coordinates(g.position)
+        prev = self._steer_lane
+        if s < 0.0 and prev is not None and prev != index:
+            # follow_road switches to the next lane 2.5 m before the current one ends; until the
+            # ego reaches the new lane's start, the lane it is on is followed (a circular lane
+            # extrapolated backwards would bend the other way)
+            lane = net.get_lane(prev)
+            s, lat = lane.local_coordinates(g.position)
+        else:
+            self._steer_lane = index
+        v = utils.not_zero(g.speed)
+        kappa = _signed_curvature(lane) if -1e-6 <= s <= lane.length + 1e-6 else 0.0
+        heading_cmd = np.clip(np.arcsin(np.clip(-g.KP_LATERAL * lat / v, -1, 1)), -np.pi / 4, np.pi / 4)
+        half = g.LENGTH / 2
+        body_ref = lane.heading_at(s) + heading_cmd - np.arcsin(np.clip(half * kappa, -1, 1))
+        rate = g.KP_HEADING * utils.wrap_to_pi(body_ref - g.heading) + g.speed * kappa
+        slip = np.arcsin(np.clip(half / v * rate, -1, 1))
+        return float(np.clip(np.arctan(2 * np.tan(slip)), -g.MAX_STEERING_ANGLE, g.MAX_STEERING_ANGLE))
 
     def _intersection(self, pts, sig, others, leader, speed_ref, slow_leader_gap: float) -> float:
         """Acceleration bound from gap acceptance (inf when not limiting). On the approach the ego

@@ -159,3 +159,37 @@ def test_lane_change_delay_keeps_the_lane_first_then_changes():
     assert d == [lane_change_delay(cfg, s, "change_lane_right") for s in range(200)]  # deterministic
     assert min(d) >= cfg.lane_change_delay_s[0] and max(d) <= cfg.lane_change_delay_s[1]
     assert np.std(d) > 0.3 and lane_change_delay(cfg, 3, "turn_left") == 0.0
+
+
+def _max_lane_offset_in_turn(command: str, seed: int, feedforward: bool) -> float:
+    """Largest |lateral offset| (m) of the expert's centre from the lane its steering follows,
+    over the steps on the junction's turn lane (from an inner ring node to another), no traffic."""
+    from closed_loop.expert import ExpertConfig
+
+    sc = SCENARIOS["intersection"]
+    env = make_env(sc, command, seed, traffic=0.0)
+    expert = Expert(env, command, sc, config=ExpertConfig(curvature_feedforward=feedforward))
+    mon = EpisodeMonitor.start(env, sc, command)
+    worst = 0.0
+    for _ in range(sc.max_steps):
+        env.step(expert.act())
+        mon.update(env)
+        lane_index = expert._steer_lane
+        if lane_index is not None and lane_index[0].startswith("ir") and lane_index[1].startswith("il"):
+            lane = env.unwrapped.road.network.get_lane(lane_index)
+            worst = max(worst, abs(float(lane.local_coordinates(env.unwrapped.vehicle.position)[1])))
+        if mon.status(env).done:
+            break
+    assert mon.status(env).success
+    return worst
+
+
+@pytest.mark.parametrize("command", ["turn_right", "turn_left"])
+def test_the_expert_keeps_the_lane_centre_through_the_turns(command):
+    # highway-env's steering_control has no curvature feedforward: its bicycle's body must point
+    # asin(L/2 kappa) outside the travel direction, so it settles inside the curve (~0.7 m on the
+    # 9 m right turn at 6 m/s); labels made from it cut the corner, and so did the model
+    old = _max_lane_offset_in_turn(command, 1, feedforward=False)
+    new = _max_lane_offset_in_turn(command, 1, feedforward=True)
+    assert old > 0.45, old
+    assert new < 0.3, new
