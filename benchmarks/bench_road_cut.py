@@ -94,13 +94,13 @@ class RoadCutPlanner(ContourDiffPlanner):
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--command", default="turn_right")
-    ap.add_argument("--seeds", default="9000:9010", help="A:B")
+    ap.add_argument("--seeds", default="9000:9010", help="A:B[,C:D ...]")
     ap.add_argument("--no-cut", action="store_true")
     ap.add_argument("--road-memory", action="store_true")
     a = ap.parse_args(argv)
-    lo, hi = (int(x) for x in a.seeds.split(":"))
+    seeds = [s for part in a.seeds.split(",") for s in range(*(int(x) for x in part.split(":")))]
     rows = []
-    for s in range(lo, hi):
+    for s in seeds:
         pl = RoadCutPlanner(cut=not a.no_cut, road_memory=a.road_memory)
         rec = run_episode(EpisodeConfig(command=a.command, seed=s, planner="contourdiff"), pl)
         rows.append({"seed": s, "outcome": rec["outcome"], "collision": bool(rec["collision"]),
