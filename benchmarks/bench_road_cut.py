@@ -19,14 +19,13 @@ import json
 
 import cv2
 import numpy as np
-
-from shapely.geometry import Polygon
 import shapely
+from shapely.geometry import Polygon
 
 from closed_loop.planners import ContourDiffPlanner
+from closed_loop.run import EpisodeConfig, run_episode
 from corridor_planner import PlannerConfig
 from corridor_planner.ground_memory import GroundMemory
-from closed_loop.run import EpisodeConfig, run_episode
 from perception.contour import canonical_contour, contour_to_mask
 from perception.labels import nearest_component
 
@@ -53,7 +52,7 @@ def road_ground(rig, road_mask: np.ndarray, max_range_m: float = 20.0):
         px = o[:, 0, :].astype(np.float64)
         if len(px) < 3:
             continue
-        g, ok = rig.backproject(px, max_range=max_range_m, clip=True)
+        g, _ = rig.backproject(px, max_range=max_range_m, clip=True)
         g = g[np.isfinite(g).all(1)]
         if len(g) >= 3:
             parts += [q for q in shapely.get_parts(shapely.make_valid(Polygon(g))) if isinstance(q, Polygon)]
@@ -69,7 +68,8 @@ class RoadCutPlanner(ContourDiffPlanner):
             kw["planner_config"] = PlannerConfig().with_overrides(["ground_memory.enabled=true"])
         super().__init__(**kw)
         self.cut, self.road_memory = cut, road_memory
-        self._road = None
+        self._road = None  # this frame's true road mask (H, W) bool
+        self._road_ground = Polygon()  # ... back-projected (ego frame, m), what the memory frees
 
     def _reset(self, env) -> None:
         super()._reset(env)

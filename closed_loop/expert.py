@@ -123,19 +123,17 @@ def scenario_of_env(env: gym.Env) -> ScenarioConfig:
     return SCENARIOS["highway"]
 
 
-def _lane_curvature(lane: AbstractLane) -> float:
-    if isinstance(lane, CircularLane):
-        return 1.0 / lane.radius
-    if isinstance(lane, StraightLane):
-        return 0.0
-    return 0.0  # other lane types are not used by the scenarios
-
-
 def _signed_curvature(lane: AbstractLane) -> float:
-    """d(heading)/ds of the lane centre [1/m], sim frame (positive: heading increases)."""
+    """d(heading)/ds of the lane centre [1/m], sim frame (positive: heading increases); 0 for
+    straight lanes (other lane types are not used by the scenarios)."""
     if isinstance(lane, CircularLane):
         return float(lane.direction) / lane.radius
     return 0.0
+
+
+def _lane_curvature(lane: AbstractLane) -> float:
+    """|curvature| of the lane centre [1/m]."""
+    return abs(_signed_curvature(lane))
 
 
 def _lane_points(lane: AbstractLane, s: np.ndarray) -> np.ndarray:
