@@ -19,8 +19,8 @@ Sampling variants (paper §III-C, §IV):
   features whether the ego should wait at a junction and where it would stop:
   `yield_speed=SPEED` also returns (probability (B,), stop distance (B,) m), `predict_yield`
   only them;
-- noise templates: `templates=True` starts each sample from its command's template contour (the
-  mean of training label contours), `templates=[commands...]` sample j from the template of
+- noise templates: `templates=True` starts each sample from its command's template contour
+  (perception.templates: the mean of K canonical training labels), `templates=[commands...]` sample j from the template of
   commands[j % len]; forward-noised to t0 with fresh noise per sample, then denoised from t0.
 Image features are computed once per image and shared by all samples and steps.
 """

@@ -32,6 +32,7 @@ from perception.data import CorridorDataset, atomic_write_json, manifest_hash
 from perception.diffusion import PREDICTION_TYPES, DDPMScheduler, SchedulerConfig
 from perception.manoeuvre import classify_contour
 from perception.model import NULL_COMMAND, ContourDiff, ModelConfig
+from perception.templates import TemplateConfig, command_templates
 
 METHODS = ("contourdiff", "segmentation", "mask_diffusion")
 
@@ -62,6 +63,13 @@ class TrainConfig:
     # draw training frames so that every command (its training token) is equally likely, whatever its
     # frame count: DAgger-style sets are lopsided (the learned driver stalls on some commands)
     balance_commands: bool = False
+    # token tuning: train only these commands' token embeddings (rows of model.cmd), every other
+    # weight and buffer frozen (the network in eval mode, so BatchNorm statistics stay), on the frames
+    # whose training token is one of them, without command dropout. Needs init_from. The other
+    # commands and the unconditioned sampler then sample exactly what init_from samples
+    tune_commands: tuple[str, ...] = ()
+    # noise templates made from the training labels (perception.templates)
+    templates: TemplateConfig = field(default_factory=TemplateConfig)
     # start from this checkpoint's weights (a fine-tune: a new run, new optimizer); a "sample" (x0)
     # checkpoint turned into a v-prediction one gets its output head negated (at the noisiest step
     # v = -x0, so the network starts where it was)
@@ -104,6 +112,18 @@ def training_command(command: int, contour: np.ndarray, rig: CameraRig) -> int:
         return int(command)
     m = classify_contour(contour, rig, "road")
     return int(command) if name in m.compatible else COMMANDS.index("follow_lane")
+
+
+def tuned_command_ids(cfg: TrainConfig) -> list[int]:
+    """TrainConfig.tune_commands as command ids (checked: known commands, a ContourDiff fine-tune)."""
+    if not cfg.tune_commands:
+        return []
+    bad = [c for c in cfg.tune_commands if c not in COMMANDS]
+    if bad:
+        raise ValueError(f"tune_commands: unknown command(s) {', '.join(bad)}; expected some of {', '.join(COMMANDS)}")
+    if cfg.method != "contourdiff" or not cfg.init_from:
+        raise ValueError("tune_commands tunes a ContourDiff checkpoint's tokens: needs method contourdiff and init_from")
+    return sorted({COMMANDS.index(c) for c in cfg.tune_commands})
 
 
 def load_split(data_dirs, cfg: TrainConfig):
@@ -154,14 +174,6 @@ def load_split(data_dirs, cfg: TrainConfig):
     return res["train"], res["val"], split
 
 
-def command_templates(contours: torch.Tensor, commands: torch.Tensor) -> torch.Tensor:
-    """(6, N, 2): per command the mean of its training label contours (canonical order makes the
-    point-wise mean meaningful); the overall mean for a command without frames."""
-    overall = contours.mean(0)
-    return torch.stack([contours[commands == c].mean(0) if (commands == c).any() else overall
-                        for c in range(len(COMMANDS))])
-
-
 def frame_weights(commands: torch.Tensor) -> torch.Tensor:
     """(F,) sampling weights of the training frames, given their command ids (F,) int: each command
     present gets the same total weight, shared equally by its frames (they sum to 1)."""
@@ -174,14 +186,20 @@ def frame_weights(commands: torch.Tensor) -> torch.Tensor:
 
 
 class EMA:
-    def __init__(self, model: torch.nn.Module, decay: float):
+    """Exponential moving average of a model's state; `keys`: only these entries are averaged (the
+    others keep their first value exactly: frozen weights)."""
+
+    def __init__(self, model: torch.nn.Module, decay: float, keys=None):
         self.decay = decay
+        self.keys = None if keys is None else set(keys)
         self.shadow = {k: v.detach().clone() for k, v in model.state_dict().items()}
 
     @torch.no_grad()
     def update(self, model: torch.nn.Module, step: int) -> None:
         d = min(self.decay, (1 + step) / (10 + step))
         for k, v in model.state_dict().items():
+            if self.keys is not None and k not in self.keys:
+                continue
             if v.dtype.is_floating_point:
                 self.shadow[k].mul_(d).add_(v.detach(), alpha=1 - d)
             else:
@@ -208,13 +226,14 @@ def jitter(images_u8: torch.Tensor, g: torch.Generator, amount: float) -> torch.
 class _Method:
     """What differs between methods: the network, its loss on a batch and its mask predictor."""
 
-    def __init__(self, cfg: TrainConfig, train_set: dict):
+    def __init__(self, cfg: TrainConfig, train_set: dict, rig: CameraRig | None = None):
         self.cfg = cfg
         self.model = self.new_model()
-        self.templates = None
+        self.templates, self.templates_info = None, None
         if cfg.method == "contourdiff":
             self.model.normalizer.fit(train_set["contour"])
-            self.templates = command_templates(train_set["contour"], train_set["command"])
+            self.templates, self.templates_info = command_templates(train_set["contour"], train_set["command"],
+                                                                    rig, cfg.templates)
             self.sched = DDPMScheduler(cfg.scheduler)
 
     def new_model(self) -> torch.nn.Module:
@@ -239,7 +258,7 @@ class _Method:
         spi = cfg.samples_per_image
         x0 = model.normalizer.normalize(train_set["contour"][idx]).repeat_interleave(spi, 0)
         cmd = train_set["command"][idx].repeat_interleave(spi, 0)
-        drop = torch.rand(cmd.shape, generator=g) < cfg.command_dropout
+        drop = torch.rand(cmd.shape, generator=g) < (0.0 if cfg.tune_commands else cfg.command_dropout)
         cmd = torch.where(drop, torch.full_like(cmd, NULL_COMMAND), cmd)
         t = torch.randint(0, self.sched.num_train_timesteps, (x0.shape[0],), generator=g)  # the whole range
         noise = torch.randn(x0.shape, generator=g)
@@ -353,13 +372,22 @@ def train(data_dir, run_dir: str, cfg: TrainConfig, progress: bool = True, stop_
         if CorridorDataset(other, episodes=[0]).meta[0]["rig"] != rig_dict:
             raise ValueError(f"{other} was recorded with another camera rig than {data_dirs[0]}")
 
+    tune = tuned_command_ids(cfg)
     torch.manual_seed(cfg.seed)
-    method = _Method(cfg, train_set)
+    method = _Method(cfg, train_set, CameraRig.from_dict(rig_dict))
     model = method.model
     if cfg.init_from and not state_json.exists():
         init_weights(model, cfg)
-    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    ema = EMA(model, cfg.ema)
+    params = list(model.parameters())
+    if tune:
+        model.requires_grad_(False)
+        model.cmd.weight.requires_grad_(True)
+        params = [model.cmd.weight]
+        keep_rows = torch.ones(model.cmd.weight.shape[0], dtype=torch.bool)
+        keep_rows[tune] = False
+        cmd_ref = model.cmd.weight.detach().clone()  # the frozen rows are those of init_from (or of the resumed run: the same)
+    opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+    ema = EMA(model, cfg.ema, keys=("cmd.weight",) if tune else None)
     g = torch.Generator().manual_seed(cfg.seed)
     step, elapsed = 0, 0.0
     if state_json.exists():
@@ -367,6 +395,8 @@ def train(data_dir, run_dir: str, cfg: TrainConfig, progress: bool = True, stop_
         # may change on resume (as may the data): a fine-tune may relabel the lane-change tokens
         free = ("iters", "threads", "lane_change_tokens", "balance_commands")
         same = {k: v for k, v in meta["config"].items() if k not in free}
+        for k, v in (("tune_commands", []), ("templates", TemplateConfig().to_dict())):
+            same.setdefault(k, v)  # a run saved before the field existed: its default
         if isinstance(same.get("model"), dict):  # a run saved before a model field existed: its default
             same["model"] = _model_dict(same["model"])
         if same != {k: v for k, v in json.loads(json.dumps(cfg.to_dict())).items() if k not in free}:
@@ -387,6 +417,8 @@ def train(data_dir, run_dir: str, cfg: TrainConfig, progress: bool = True, stop_
         "train": cfg.to_dict(), "rig": rig_dict, "label": first_ep.get("label"),
         "image_normalisation": {"mean": list(cfg.model.image_mean), "std": list(cfg.model.image_std),
                                 "input": "RGB uint8 / 255"},
+        **({"templates": {"config": cfg.templates.to_dict(), "commands": method.templates_info}}
+           if method.templates_info is not None else {}),
         "data": {"dirs": data_dirs,
                  "manifest_sha256": {d: manifest_hash(d) if (Path(d) / "manifest.json").exists() else None
                                      for d in data_dirs},
@@ -415,6 +447,12 @@ def train(data_dir, run_dir: str, cfg: TrainConfig, progress: bool = True, stop_
     t_last = time.time()
     end = cfg.iters if stop_at is None else min(cfg.iters, stop_at)
     weights = frame_weights(train_set["command"]) if cfg.balance_commands else None
+    if tune:  # only the tuned tokens' frames (balanced between them when asked, else uniform)
+        on = torch.isin(torch.as_tensor(train_set["command"]).long(), torch.tensor(tune))
+        if not bool(on.any()):
+            raise ValueError(f"no training frame has the token of {', '.join(cfg.tune_commands)}")
+        weights = (weights if weights is not None else torch.ones(len(on), dtype=torch.float64)) * on
+        model.eval()  # frozen BatchNorm statistics
     while step < end:
         if weights is None:
             idx = torch.randint(0, F_train, (cfg.batch,), generator=g)
@@ -427,7 +465,12 @@ def train(data_dir, run_dir: str, cfg: TrainConfig, progress: bool = True, stop_
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
         opt.step()
+        if tune:
+            with torch.no_grad():
+                model.cmd.weight[keep_rows] = cmd_ref[keep_rows]
         ema.update(model, step)
+        if tune:
+            ema.shadow["cmd.weight"][keep_rows] = cmd_ref[keep_rows]
         step += 1
         now = time.time()
         elapsed += now - t_last
@@ -476,6 +519,8 @@ def main(argv: list[str] | None = None) -> int:
                          "only where the label shows it (else follow_lane)")
     ap.add_argument("--balance-commands", action="store_true",
                     help="draw frames so that every command is equally likely (may change on resume)")
+    ap.add_argument("--tune-commands", nargs="+", default=[], metavar="COMMAND",
+                    help="train only these commands' token embeddings (all else frozen; needs --init-from)")
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
     try:
@@ -485,6 +530,7 @@ def main(argv: list[str] | None = None) -> int:
     cfg = TrainConfig(balance_commands=args.balance_commands, method=args.method, iters=args.iters, batch=args.batch, lr=args.lr, seed=args.seed,
                       val_interval=args.val_interval, threads=args.threads,
                       lane_change_tokens=args.lane_change_tokens, init_from=args.init_from,
+                      tune_commands=tuple(args.tune_commands),
                       final_timestep=args.final_timestep,
                       model=model_cfg,
                       scheduler=SchedulerConfig(prediction_type=args.prediction_type))

@@ -191,3 +191,32 @@ def test_a_run_saved_before_point_strides_existed_resumes(tiny_dataset, tmp_path
     wa, _, _ = load_checkpoint(straight)
     wb, _, _ = load_checkpoint(resumed)
     assert all(torch.equal(wa[k], wb[k]) for k in wa)
+
+
+def test_token_tuning_changes_only_the_tuned_commands_tokens(tiny_dataset, tmp_path):
+    """--tune-commands: every weight and buffer of init_from is kept to the bit except the tuned
+    command's token row, which moves; a bad request is refused."""
+    from dataclasses import replace
+
+    from perception.commands import COMMANDS
+
+    src = train(str(tiny_dataset), str(tmp_path / "base"), _cfg(iters=2), progress=False)
+    w0, _, _ = load_checkpoint(src)
+    cfg = replace(_cfg(iters=3), init_from=str(src), tune_commands=("change_lane_right",), lr=1e-2)
+    ck = train(str(tiny_dataset), str(tmp_path / "tune"), cfg, progress=False)
+    w1, c1, _ = load_checkpoint(ck)
+    assert set(w1) == set(w0)
+    for k in w0:
+        if k != "cmd.weight":
+            assert torch.equal(w0[k], w1[k]), k
+    row = COMMANDS.index("change_lane_right")
+    others = [i for i in range(w0["cmd.weight"].shape[0]) if i != row]
+    assert torch.equal(w0["cmd.weight"][others], w1["cmd.weight"][others])
+    assert (w0["cmd.weight"][row] - w1["cmd.weight"][row]).abs().max() > 1e-4
+    assert c1["train"]["tune_commands"] == ["change_lane_right"] and "templates" in c1
+    with pytest.raises(ValueError, match="unknown command"):
+        train(str(tiny_dataset), str(tmp_path / "bad"), replace(cfg, tune_commands=("fly",)), progress=False)
+    with pytest.raises(ValueError, match="init_from"):
+        train(str(tiny_dataset), str(tmp_path / "bad2"), replace(cfg, init_from=None), progress=False)
+    with pytest.raises(ValueError, match="no training frame"):
+        train(str(tiny_dataset), str(tmp_path / "bad3"), replace(cfg, tune_commands=("turn_left",)), progress=False)
