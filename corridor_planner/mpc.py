@@ -77,11 +77,6 @@ class MPCConfig:
     hard_precheck_m: float = 0.05  # guess this far outside in those stages: solve them soft instead
     # weights
     w_lat: float = 2.0
-    # bends: the lateral reference moves this far (m) off the centre line towards the outside of
-    # the bend, in full where the centre line's curvature reaches turn_outward_kappa (1/m), in
-    # proportion below; clipped so that the car's sides stay inside the section there. 0: the centre line
-    turn_outward_m: float = 0.0
-    turn_outward_kappa: float = 1.0 / 15.0
     w_yaw: float = 4.0
     w_v: float = 0.4
     w_a: float = 0.05
@@ -550,27 +545,12 @@ def stage_data(cor: Corridor, X: np.ndarray, cfg: MPCConfig, target_speed: float
         float(target_speed), cfg.a_lat_max, cfg.lat_margin_m,
         _NO_TIGHT if tight is None else np.asarray(tight, dtype=np.float64),
         r, n, s_c, yaw, vref, vcap, ptn, nr, lo, hi, lo_h, hi_h, ft, foff, g0, s_all)
-    if cfg.turn_outward_m > 0:
-        r = r + n * outward_offset(cor, s_c, cfg)[:, None]
     return StageData(r=r, n=n, s=s_c, yaw_ref=yaw, v_ref=vref, v_cap=vcap, pt_n=ptn, pt_nr=nr,
                      pt_lo=lo, pt_hi=hi, pt_lo_hard=lo_h, pt_hi_hard=hi_h, fr_t=ft, fr_off=foff,
                      s_stop=stop.s_front, s_pts=s_all[:, 1:1 + nP], pt_g0=g0, s_all=s_all)
 
 
 _NO_TIGHT = np.zeros((0, 0, 0))
-
-
-def outward_offset(cor: Corridor, s: np.ndarray, cfg: MPCConfig) -> np.ndarray:
-    """(K,) lateral offsets (m, left +) of the reference from the centre line at arc lengths s (K,) m:
-    MPCConfig.turn_outward_m towards the outside of the bend, scaled by |curvature| /
-    turn_outward_kappa up to 1, clipped to the section's room for the car."""
-    s = np.asarray(s, dtype=np.float64)
-    kap = np.interp(s, cor.s, cor.curvature)
-    e = -np.sign(kap) * cfg.turn_outward_m * np.clip(np.abs(kap) / cfg.turn_outward_kappa, 0.0, 1.0)
-    half = cfg.width_m / 2 + cfg.lat_margin_m
-    lo = np.minimum(np.interp(s, cor.s, cor.lo) + half, 0.0)
-    hi = np.maximum(np.interp(s, cor.s, cor.hi) - half, 0.0)
-    return np.clip(e, lo, hi)
 
 
 # ----------------------------------------------------------------------------------------------
