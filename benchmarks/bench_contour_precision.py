@@ -13,10 +13,14 @@ On the held-out frames of DIR (perception.evaluate's frame pick, the first --fra
   of the unconditioned samples (`base`), of the command-conditioned ones (`class_conditioned`), and
   `command_accuracy` (perception.evaluate's: the share of commanded samples whose manoeuvre is the
   command, on the frames whose label shows it).
+- `commanded_templates` (a checkpoint with noise templates): on the frames whose label shows their
+  command, the commanded samples of the default sampler (the token alone) and those started from
+  the command's own template (templates=True): IoU and command accuracy.
 - `lane_changes`: up to --lane-change-frames frames of the whole set whose label shows a lane change
   (its manoeuvre is the frame's change_lane_* command), evenly spaced: per frame the label's and the
   k commanded samples' lateral offset (m), heading change (deg), reach (the ground polygon's far
-  x, m) and top image row (px), and the ranges over all of them.
+  x, m) and top image row (px), and the ranges over all of them (the median lateral shift towards
+  the target lane too); with templates also the samples started from the command's template.
 Seeds are fixed (the noise of frame n is seeded with n), so a run is deterministic for one machine.
 """
 from __future__ import annotations
@@ -100,6 +104,31 @@ def sampled_precision(policy: ContourDiffPolicy, ds: CorridorDataset, frames: li
             "command_accuracy": hits / total if total else float("nan"), "command_frames": total // k}
 
 
+def commanded_template_precision(policy: ContourDiffPolicy, ds: CorridorDataset, frames: list[int], k: int) -> dict:
+    """Commanded samples started from their own command's noise template (templates=True, the
+    checkpoint's t0 and few-step sampler), on the frames whose label shows the command: IoU and
+    command accuracy, beside the token alone (default sampler) on the same frames."""
+    tok, tpl, hit_tok, hit_tpl, n_fr = [], [], 0, 0, 0
+    for n, i in enumerate(frames):
+        d = ds[i]
+        cmd = COMMANDS[d["command"]]
+        fam = family_of(cmd)
+        if classify_contour(d["contour"], policy.rig, fam).command != cmd:
+            continue
+        a = policy.predict(d["image"][None], cmd, k=k, seed=n)[0]
+        b = policy.predict(d["image"][None], cmd, k=k, seed=n, templates=True)[0]
+        tok.append(_iou(a, d))
+        tpl.append(_iou(b, d))
+        hit_tok += sum(classify_contour(c, policy.rig, fam).command == cmd for c in a)
+        hit_tpl += sum(classify_contour(c, policy.rig, fam).command == cmd for c in b)
+        n_fr += 1
+    nan = float("nan")
+    return {"frames": n_fr, "token_iou": float(np.mean(tok)) if tok else nan,
+            "token_command_accuracy": hit_tok / (k * n_fr) if n_fr else nan,
+            "token_template_iou": float(np.mean(tpl)) if tpl else nan,
+            "token_template_command_accuracy": hit_tpl / (k * n_fr) if n_fr else nan}
+
+
 def _shape(contour: np.ndarray, rig, H: int) -> dict:
     m = classify_contour(contour, rig, "road")
     g = ground_polygon(contour, rig, 60.0, 2.0)
@@ -124,8 +153,12 @@ def lane_change_shapes(policy: ContourDiffPolicy, ds: CorridorDataset, n_frames:
         H = d["mask"].shape[0]
         cmd = COMMANDS[d["command"]]
         cs = policy.predict(d["image"][None], cmd, k=k, seed=i)[0]
-        rows.append({"frame": int(i), "command": cmd, "label": _shape(d["contour"], policy.rig, H),
-                     "samples": [_shape(c, policy.rig, H) for c in cs]})
+        row = {"frame": int(i), "command": cmd, "label": _shape(d["contour"], policy.rig, H),
+               "samples": [_shape(c, policy.rig, H) for c in cs]}
+        if policy.templates is not None:  # the same, each sample from its command's template
+            ts = policy.predict(d["image"][None], cmd, k=k, seed=i, templates=True)[0]
+            row["template_samples"] = [_shape(c, policy.rig, H) for c in ts]
+        rows.append(row)
     def rng(vals):
         v = np.asarray([x for x in vals if np.isfinite(x)])
         return [float(v.min()), float(v.max())] if len(v) else None
@@ -140,8 +173,14 @@ def lane_change_shapes(policy: ContourDiffPolicy, ds: CorridorDataset, n_frames:
             "sample_top_row_px": rng([s["top_row_px"] for s in smp]),
             "sample_lateral_towards_side_m": rng(side),
             "sample_heading_towards_side_deg": rng([sign[r["frame"]] * s["heading_deg"] for r in rows for s in r["samples"]]),
+            "sample_lateral_towards_side_median_m": float(np.median(side)) if side else float("nan"),
             "samples_classified_as_the_command": float(np.mean([s["command"] == r["command"] for r in rows for s in r["samples"]]))
             if rows else float("nan"),
+            **({"template_sample_lateral_towards_side_median_m": float(np.median(
+                [sign[r["frame"]] * s["lateral_m"] for r in rows for s in r["template_samples"]])),
+                "template_samples_classified_as_the_command": float(np.mean(
+                    [s["command"] == r["command"] for r in rows for s in r["template_samples"]]))}
+               if rows and "template_samples" in rows[0] else {}),
             "rows": rows}
 
 
@@ -172,6 +211,8 @@ def main(argv: list[str] | None = None) -> int:
     res |= {
         "schedules": {",".join(map(str, s)): sampled_precision(policy, ds, frames, s, args.k) for s in args.schedules},
     }
+    if policy.templates is not None:
+        res["commanded_templates"] = commanded_template_precision(policy, ds, frames, args.k)
     if args.lane_change_frames:
         res["lane_changes"] = lane_change_shapes(policy, ds, args.lane_change_frames, args.k)
     res["seconds"] = time.time() - t0
