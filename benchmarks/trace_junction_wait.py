@@ -1,6 +1,7 @@
 """Why a ContourDiff episode waits: its planner's per-step decisions. Prints ONE JSON object.
 
     python benchmarks/trace_junction_wait.py --command go_straight --seed 9905 [--checkpoint CKPT] [--every 10]
+                                             [--torch-threads 1]
 
 Runs one closed-loop episode as `closed_loop.run` does (the default ContourDiff planner) and records,
 for every planning call, the plan's status, the ego's speed (m/s), the yield head's decision
@@ -49,7 +50,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=9905)
     ap.add_argument("--checkpoint", default=None)
     ap.add_argument("--every", type=int, default=10)
+    ap.add_argument("--torch-threads", type=int, default=1, help="as closed_loop.benchmark's default (outcomes depend on it)")
     args = ap.parse_args(argv)
+    from closed_loop.run import set_torch_threads
+
+    set_torch_threads(args.torch_threads)
     rec, rows = trace(args.command, args.seed, args.checkpoint)
     status, decisions, run, longest = {}, {}, 0, 0
     for r in rows:
@@ -59,6 +64,7 @@ def main(argv: list[str] | None = None) -> int:
         run = run + 1 if d == "yield" else 0
         longest = max(longest, run)
     out = {"command": args.command, "seed": args.seed, "checkpoint": args.checkpoint or "shipped",
+           "torch_threads": args.torch_threads,
            "outcome": rec["outcome"], "steps": rec["steps"], "statuses": status, "yield_decisions": decisions,
            "longest_yield_run_steps": longest,
            "rows": [{"step": i, **r} for i, r in enumerate(rows) if i % max(1, args.every) == 0]}

@@ -35,6 +35,10 @@ from perception.model import NULL_COMMAND, ContourDiff, ModelConfig
 from perception.templates import TemplateConfig, command_templates
 
 METHODS = ("contourdiff", "segmentation", "mask_diffusion")
+# heads trained on the frozen encoder features (perception.obstacles, perception.yield_head): their
+# tensors' prefixes in a checkpoint's extras and their config.json keys
+HEAD_PREFIXES = ("obstacle_head.", "yield_head.")
+HEAD_KEYS = ("obstacle_head", "yield_head")
 
 
 @dataclass
@@ -435,9 +439,19 @@ def train(data_dir, run_dir: str, cfg: TrainConfig, progress: bool = True, stop_
         atomic_write_json(state_json, {"step": step, "config": cfg.to_dict(), "optimizer": om,
                                        "elapsed_s": elapsed})
 
+    heads_extra, heads_cfg = {}, {}
+    if tune:  # the encoder is frozen: init_from's heads on its features still fit, so they travel along
+        _, src_cfg, src_extra = load_checkpoint(cfg.init_from)
+        heads_extra = {k: v for k, v in src_extra.items() if k.startswith(HEAD_PREFIXES)}
+        heads_cfg = {k: src_cfg[k] for k in HEAD_KEYS if k in src_cfg}
+        # and what made init_from (its own training record), so the checkpoint's history stays readable
+        heads_cfg["init_from_record"] = {k: src_cfg[k] for k in ("step", "train", "data", "train_elapsed_s",
+                                                                  "init_from_record") if k in src_cfg}
+
     def save_ema_checkpoint(extra_cfg: dict):
         extra = {"templates": method.templates} if method.templates is not None else {}
-        save_checkpoint(run / "checkpoint", ema.shadow, {**config_json, **extra_cfg}, extra=extra)
+        save_checkpoint(run / "checkpoint", ema.shadow, {**config_json, **heads_cfg, **extra_cfg},
+                        extra={**extra, **heads_extra})
 
     metrics_csv = run / "metrics.csv"
     F_train = len(train_set["image"])

@@ -195,16 +195,23 @@ def test_a_run_saved_before_point_strides_existed_resumes(tiny_dataset, tmp_path
 
 def test_token_tuning_changes_only_the_tuned_commands_tokens(tiny_dataset, tmp_path):
     """--tune-commands: every weight and buffer of init_from is kept to the bit except the tuned
-    command's token row, which moves; a bad request is refused."""
+    command's token row, which moves; init_from's heads are kept; a bad request is refused."""
     from dataclasses import replace
 
     from perception.commands import COMMANDS
 
-    src = train(str(tiny_dataset), str(tmp_path / "base"), _cfg(iters=2), progress=False)
+    from perception.checkpoint import save_checkpoint_with_head
+
+    base = train(str(tiny_dataset), str(tmp_path / "base"), _cfg(iters=2), progress=False)
+    src = tmp_path / "with_head"  # a head on the frozen features travels along: they are unchanged
+    head = {"w": torch.arange(6.0).view(2, 3)}
+    save_checkpoint_with_head(base, src, "yield_head.", "yield_head", head, {"config": {"threshold": 0.5}})
     w0, _, _ = load_checkpoint(src)
     cfg = replace(_cfg(iters=3), init_from=str(src), tune_commands=("change_lane_right",), lr=1e-2)
     ck = train(str(tiny_dataset), str(tmp_path / "tune"), cfg, progress=False)
-    w1, c1, _ = load_checkpoint(ck)
+    w1, c1, e1 = load_checkpoint(ck)
+    assert torch.equal(e1["yield_head.w"], head["w"]) and c1["yield_head"] == {"config": {"threshold": 0.5}}
+    assert c1["init_from_record"]["step"] == 2 and c1["init_from_record"]["train"]["iters"] == 2
     assert set(w1) == set(w0)
     for k in w0:
         if k != "cmd.weight":
