@@ -13,8 +13,9 @@ high-level command", K a hyperparameter; sampling then starts from the template 
   point-wise mean is a contour; but the mean of every canonical lane change (their shifts start at
   different ranges, their lengths differ) is a short bend that the classifier calls follow_lane.
   The K canonical labels nearest the command's medoid (mean point distance, image-normalized
-  coordinates) average to a typical one: on session 17's training logs the templates of both lane
-  changes are lane changes for K = 1 ... 32 and not for all 50 of them.
+  coordinates) average to a typical one: on 40 episodes of session 17's training logs the templates
+  of both lane changes are lane changes for K = 1 ... 32, and the mean of all ~50 canonical ones is
+  not (its length falls to 14-17 m).
 
 Before session 17 the templates were the mean of every training label of the command (`TemplateConfig(canonical=False,
 k=None)` reproduces them). Frames: image-normalized contour coordinates (DESIGN.md), (N, 2) per
