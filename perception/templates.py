@@ -124,19 +124,24 @@ def command_templates(contours, commands, rig=None, config: TemplateConfig = Tem
 def dataset_labels(data_dirs) -> tuple[np.ndarray, np.ndarray, dict]:
     """The valid frames' label contours (F, N, 2) and command ids (F,) of one or more dataset
     folders, and the rig (as a dict) they were recorded with (all folders must share it)."""
-    from perception.data import CorridorDataset
+    import json
+
+    from perception.data import EPISODE_GLOB
 
     xs, cs, rig = [], [], None
     for d in data_dirs:
-        ds = CorridorDataset(d, only_valid=True, cache_episodes=1)
-        r = ds.meta[0]["rig"]
-        if rig is not None and r != rig:
-            raise ValueError(f"{d} was recorded with another camera rig than {data_dirs[0]}")
-        rig = r
-        for i in range(len(ds)):
-            it = ds[i]
-            xs.append(it["contour"])
-            cs.append(it["command"])
+        files = sorted(Path(d).glob(EPISODE_GLOB))
+        if not files:
+            raise FileNotFoundError(f"no episode files ({EPISODE_GLOB}) in {d}")
+        for f in files:  # only the labels: the images and masks are not decoded
+            with np.load(f, allow_pickle=False) as z:
+                r = json.loads(str(z["meta"]))["rig"]
+                valid = z["valid"]
+                xs.extend(z["contour"][valid].astype(np.float32))
+                cs.extend(z["command"][valid].astype(int))
+            if rig is not None and r != rig:
+                raise ValueError(f"{d} was recorded with another camera rig than {data_dirs[0]}")
+            rig = r
     if not xs:
         raise ValueError(f"no valid frames in {list(data_dirs)}")
     return np.stack(xs), np.asarray(cs), rig

@@ -32,13 +32,15 @@ from perception.data import CorridorDataset, atomic_write_json, manifest_hash
 from perception.diffusion import PREDICTION_TYPES, DDPMScheduler, SchedulerConfig
 from perception.manoeuvre import classify_contour
 from perception.model import NULL_COMMAND, ContourDiff, ModelConfig
+from perception.obstacles import PREFIX as OBSTACLE_HEAD_PREFIX
 from perception.templates import TemplateConfig, command_templates
+from perception.yield_head import PREFIX as YIELD_HEAD_PREFIX
 
 METHODS = ("contourdiff", "segmentation", "mask_diffusion")
-# heads trained on the frozen encoder features (perception.obstacles, perception.yield_head): their
-# tensors' prefixes in a checkpoint's extras and their config.json keys
-HEAD_PREFIXES = ("obstacle_head.", "yield_head.")
-HEAD_KEYS = ("obstacle_head", "yield_head")
+# heads trained on the frozen encoder features: their tensors' prefixes in a checkpoint's extras
+# ("obstacle_head.", "yield_head.") and their config.json keys (the same without the dot)
+HEAD_PREFIXES = (OBSTACLE_HEAD_PREFIX, YIELD_HEAD_PREFIX)
+HEAD_KEYS = tuple(p.rstrip(".") for p in HEAD_PREFIXES)
 
 
 @dataclass
