@@ -3,7 +3,7 @@
     python -m closed_loop.benchmark --commands all --seeds 1000:1020 --planners contourdiff,oracle,lane,expert
                                     --workers 2 --json OUT.json [--traffic X] [--shard i/n]
                                     [--faults none blank:0.1 noise:8,pitch:2 ...] [--checkpoint DIR]
-                                    [--max-steps N]
+                                    [--max-steps N] [--keep-crashed]
     python -m closed_loop.benchmark --merge a.json b.json ... --json OUT.json
 
 Seeds: "A:B" is A, A+1, ..., B-1 (Python's range); "A" one seed; "A,B,C" a list. Each fault
@@ -23,6 +23,11 @@ Rates: collision = the ego crashed (highway-env's `crashed`; split into rear-end
 off-road = a corner of its footprint left the road in some step; success = the command was
 completed (closed_loop.scenarios.command_completed) without a collision. Latency: wall clock per
 planner call, so it depends on the machine and its load (reported with the CPU model).
+
+World: crashed traffic is towed away after the scenario's `tow_crashed_after_s` (5 s;
+closed_loop.scenarios.TowCrashedTraffic) so that two traffic cars that crashed into each other do
+not block a junction for good; `--keep-crashed` keeps highway-env's own world. Each episode record
+says which (`config.tow_crashed_after_s`, null: kept) and how many cars were towed.
 """
 from __future__ import annotations
 
@@ -34,6 +39,7 @@ import platform
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -41,6 +47,7 @@ import numpy as np
 from closed_loop.faults import fault_label, parse_faults
 from closed_loop.metrics import wilson_interval
 from closed_loop.planners import PLANNERS
+from closed_loop.scenarios import SCENARIOS
 from perception.commands import COMMANDS, command_name
 from perception.data import atomic_write_bytes
 
@@ -106,7 +113,7 @@ def episode_list(planners, commands, seeds, fault_settings) -> list[tuple[str, s
 def episode_key(rec: dict) -> tuple:
     c = rec["config"]
     return (c["faults"], c["planner"], c["command"], int(c["seed"]), float(c["traffic"]), c.get("max_steps"),
-            tuple(c.get("planner_overrides") or ()))
+            tuple(c.get("planner_overrides") or ()), c.get("tow_crashed_after_s"))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -126,7 +133,8 @@ def _init_worker(threads: int) -> None:
 
 
 def _run_job(job: tuple, traffic: float, checkpoint: str | None, max_steps: int | None,
-             cd_options: dict | None = None, planner_overrides: tuple[str, ...] = ()) -> dict:
+             cd_options: dict | None = None, planner_overrides: tuple[str, ...] = (),
+             keep_crashed: bool = False) -> dict:
     from closed_loop.planners import make_planner
     from closed_loop.run import MPC_PLANNERS, EpisodeConfig, planner_config_options, run_episode
 
@@ -138,7 +146,8 @@ def _run_job(job: tuple, traffic: float, checkpoint: str | None, max_steps: int 
         kw.update(planner_config_options(planner, overrides))
         _PLANNERS[key] = make_planner(planner, checkpoint=checkpoint, **kw)
     cfg = EpisodeConfig(command=command, seed=seed, planner=planner, traffic=traffic, faults=faults,
-                        max_steps=max_steps, checkpoint=checkpoint, planner_overrides=overrides)
+                        max_steps=max_steps, checkpoint=checkpoint, planner_overrides=overrides,
+                        keep_crashed=keep_crashed)
     try:
         return run_episode(cfg, _PLANNERS[key])
     except Exception as e:  # noqa: BLE001 - the harness itself failed: record it, keep going
@@ -371,6 +380,9 @@ def merge(paths: list[str]) -> tuple[list[dict], dict]:
     traffics = {c.get("traffic") for c in configs}
     if len(traffics) > 1:
         raise ValueError(f"cannot merge outputs with different --traffic: {sorted(map(str, traffics))}")
+    tows = {bool(c.get("keep_crashed", True)) for c in configs}  # outputs before towing kept them
+    if len(tows) > 1:
+        raise ValueError("cannot merge outputs with and without --keep-crashed (towed and kept crashed traffic)")
     cfg = dict(configs[0]) if configs else {}
     cfg.pop("shard", None)
     cfg["merged_from"] = [str(p) for p in paths]
@@ -407,6 +419,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--shard", default=None, help="i/n: run every n-th episode from the i-th")
     ap.add_argument("--checkpoint", default=None, help="ContourDiff checkpoint (default: the shipped one)")
     ap.add_argument("--max-steps", type=int, default=None, help="cap every episode at this many steps")
+    ap.add_argument("--keep-crashed", action="store_true",
+                    help="leave crashed traffic on the road for good (highway-env's own world; default: towed)")
     ap.add_argument("--json", required=True, help="output JSON (Markdown and plots go beside it)")
     ap.add_argument("--merge", nargs="+", default=None, help="merge these benchmark outputs instead of running")
     ap.add_argument("--k", type=int, default=None, help="contourdiff: corridors per frame (default: the checkpoint's)")
@@ -466,7 +480,9 @@ def main(argv: list[str] | None = None) -> int:
     config = {"command_line": cmdline, "planners": planners, "commands": commands, "seeds": seeds,
               "seeds_spec": args.seeds, "fault_settings": settings, "traffic": args.traffic,
               "workers": args.workers, "torch_threads": args.torch_threads, "shard": f"{shard[0]}/{shard[1]}", "checkpoint": ckpt,
-              "max_steps": args.max_steps, "contourdiff_options": cd_options, "planner_overrides": list(overrides), "episodes_in_shard": len(jobs), "machine": _machine(),
+              "max_steps": args.max_steps, "keep_crashed": args.keep_crashed,
+              "scenarios": {name: asdict(sc) for name, sc in SCENARIOS.items()},
+              "contourdiff_options": cd_options, "planner_overrides": list(overrides), "episodes_in_shard": len(jobs), "machine": _machine(),
               "versions": library_versions(),
               "policy_hz": 10, "simulation_hz": 20}
     t0 = time.perf_counter()
@@ -475,7 +491,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.workers == 1:
         _init_worker(args.torch_threads)
         for job in jobs:
-            records.append(_run_job(job, args.traffic, ckpt, args.max_steps, cd_options, overrides))
+            records.append(_run_job(job, args.traffic, ckpt, args.max_steps, cd_options, overrides,
+                                    args.keep_crashed))
             bar.set_postfix_str(f"{job[1]} {job[2]} {records[-1].get('outcome', 'error')}")
             bar.update(1)
     else:
@@ -483,7 +500,8 @@ def main(argv: list[str] | None = None) -> int:
 
         with ProcessPoolExecutor(max_workers=args.workers, mp_context=mp.get_context("spawn"),
                                  initializer=_init_worker, initargs=(args.torch_threads,)) as ex:
-            futs = {ex.submit(_run_job, job, args.traffic, ckpt, args.max_steps, cd_options, overrides): job for job in jobs}
+            futs = {ex.submit(_run_job, job, args.traffic, ckpt, args.max_steps, cd_options, overrides,
+                              args.keep_crashed): job for job in jobs}
             for fut in as_completed(futs):
                 records.append(fut.result())
                 bar.update(1)

@@ -37,7 +37,7 @@ from closed_loop.faults import FaultInjector, fault_label, parse_faults
 from closed_loop.frames import sim_to_ego, vehicle_world_pose
 from closed_loop.metrics import footprint_offroad, footprint_time_to_collision
 from closed_loop.planners import PLANNERS, CheckpointMissing, Planner, make_planner
-from closed_loop.scenarios import EpisodeMonitor, get_scenario, make_env, scenario_for_command
+from closed_loop.scenarios import EpisodeMonitor, get_scenario, make_env, scenario_for_command, with_overrides
 from closed_loop.video import VideoWriter
 from perception.data import atomic_write_bytes
 from perception.commands import COMMANDS, command_name
@@ -58,6 +58,7 @@ class EpisodeConfig:
     checkpoint: str | None = None  # contourdiff only; None: the shipped default
     fallback_decel: float = 4.0  # m/s^2 of the safe braking action
     planner_overrides: tuple[str, ...] = ()  # MPC planners: PlannerConfig.with_overrides(["KEY=VALUE", ...])
+    keep_crashed: bool = False  # True: crashed traffic stays on the road for good (highway-env's own world)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -156,6 +157,8 @@ def run_episode(cfg: EpisodeConfig, planner: Planner | None = None, video: str |
 
     command = command_name(cfg.command)
     sc = get_scenario(cfg.scenario) if cfg.scenario else scenario_for_command(command, cfg.seed)
+    if cfg.keep_crashed:
+        sc = with_overrides(sc, tow_crashed_after_s=None)
     faults = FaultInjector(parse_faults(cfg.faults), cfg.seed)
     if planner is None:
         planner = make_planner(cfg.planner, checkpoint=cfg.checkpoint, fallback_decel=cfg.fallback_decel,
@@ -240,6 +243,7 @@ def run_episode(cfg: EpisodeConfig, planner: Planner | None = None, video: str |
             frame = cam.render(u.road, ego) if cam is not None else None
             writer.add(frame, None, env.render(), [f"end: {'collision' if status.crashed else 'success' if status.success else 'timeout' if status.timeout else 'step limit'}"])
     finally:
+        towed = int(getattr(env, "towed", 0))
         if writer is not None:
             writer.close()
         env.close()
@@ -251,7 +255,8 @@ def run_episode(cfg: EpisodeConfig, planner: Planner | None = None, video: str |
         "config": {**cfg.to_dict(), "command": command, "faults": fault_label(faults.config),
                    "scenario": sc.name, "scenario_class": sc.scenario_class, "max_steps": limit,
                    "policy_hz": sc.policy_frequency, "simulation_hz": sc.simulation_frequency,
-                   "planner_settings": planner.describe(), "rig_matches_camera": rig_matches},
+                   "planner_settings": planner.describe(), "rig_matches_camera": rig_matches,
+                   "tow_crashed_after_s": sc.tow_crashed_after_s},
         "outcome": outcome,
         "collision": bool(status.crashed),
         "collision_kind": collision_kind,
@@ -273,6 +278,7 @@ def run_episode(cfg: EpisodeConfig, planner: Planner | None = None, video: str |
         "fallback_reasons": reasons,
         "statuses": statuses,
         "fault_counts": dict(faults.counts),
+        "towed_vehicles": towed,
         "wall_s": time.perf_counter() - t_start,
         "latencies_ms": [round(float(x), 2) for x in lat],
     }
@@ -381,6 +387,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--faults", default="none", help="e.g. blank:0.1,noise:8,pitch:2,drop:0.1,deadline:100,solver:0.05")
     ap.add_argument("--scenario", default=None, help="override the command's scenario (follow_lane: highway | curved_road)")
     ap.add_argument("--max-steps", type=int, default=None, help="stop after this many policy steps")
+    ap.add_argument("--keep-crashed", action="store_true",
+                    help="leave crashed traffic on the road for good (highway-env's own world; "
+                         "default: towed after the scenario's tow_crashed_after_s)")
     ap.add_argument("--video", default=None, help="write the video here (.mp4)")
     ap.add_argument("--json", default=None, help="write the record here")
     ap.add_argument("--plot", default=None, help="trajectory plot (default: next to --video / --json)")
@@ -406,7 +415,8 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError(f"scenario {args.scenario!r} does not serve {command!r}")
         cfg = EpisodeConfig(command=command, seed=args.seed, planner=args.planner, traffic=args.traffic,
                             faults=faults, max_steps=args.max_steps, scenario=args.scenario,
-                            checkpoint=args.checkpoint, planner_overrides=tuple(args.planner_set))
+                            checkpoint=args.checkpoint, planner_overrides=tuple(args.planner_set),
+                            keep_crashed=args.keep_crashed)
         planner = make_planner(cfg.planner, checkpoint=cfg.checkpoint, fallback_decel=cfg.fallback_decel,
                                **contourdiff_options(cfg.planner, args.k, args.ddim_steps, args.templates, args.yield_source),
                                **planner_config_options(cfg.planner, cfg.planner_overrides))

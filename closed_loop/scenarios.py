@@ -45,7 +45,7 @@ __all__ = [
     "ScenarioConfig", "SCENARIOS", "INTERSECTION_DESTINATIONS", "LANE_CHANGE_OFFSET",
     "IntersectionIDMVehicle", "CurvedRoadEnv", "scenario_for_command", "get_scenario", "make_env",
     "EpisodeMonitor", "EpisodeStatus", "command_completed", "ego_lane_offset", "with_overrides",
-    "IDM_DEFAULTS", "IDM_INTERSECTION", "HIGHWAY_ENV_SPAWN_RATE",
+    "IDM_DEFAULTS", "IDM_INTERSECTION", "HIGHWAY_ENV_SPAWN_RATE", "TowCrashedTraffic",
 ]
 
 # --------------------------------------------------------------------------------------------------
@@ -252,6 +252,9 @@ class ScenarioConfig:
     steering_range: tuple[float, float] = (-math.pi / 4, math.pi / 4)  # [rad], front wheel
     end_on_success: bool = True  # lane changes / intersection: the episode ends when completed
     min_follow_distance: float = 60.0  # [m] that follow_lane must cover to count as completed
+    # [s] a crashed car other than the ego is towed away (removed from the road) this long after
+    # its crash; None keeps it for good, as highway-env does (TowCrashedTraffic)
+    tow_crashed_after_s: float | None = 5.0
 
     def __post_init__(self) -> None:
         if self.scenario_class not in ("intersection", "multi_lane", "curved_road"):
@@ -261,6 +264,10 @@ class ScenarioConfig:
                              f"is not a multiple of policy_frequency {self.policy_frequency}")
         for c in self.commands:
             command_id(c)  # raises on an unknown name
+        if self.tow_crashed_after_s is not None and not (self.tow_crashed_after_s >= 0.0
+                                                         and math.isfinite(self.tow_crashed_after_s)):
+            raise ValueError(f"scenario {self.name!r}: tow_crashed_after_s must be a finite number >= 0 "
+                             f"or None, got {self.tow_crashed_after_s!r}")
 
     @property
     def dt(self) -> float:
@@ -377,6 +384,54 @@ def scenario_for_command(command: str | int, seed: int | None = None) -> Scenari
     return SCENARIOS[names[0 if seed is None else int(seed) % len(names)]]
 
 
+class TowCrashedTraffic(gym.Wrapper):
+    """Removes crashed traffic from the road ``after_s`` seconds after its crash (a tow truck).
+
+    highway-env never removes a crashed car, and its intersection traffic yields late (a 2 Hz
+    check with a straight-line prediction), so two cars of the traffic now and then crash in the
+    middle of the junction and block it for the rest of the episode: every junction timeout of the
+    expert on seeds 9900-9909 is one of those (the README's Closed loop, "Towing"). Until it is towed, a
+    crashed car is an obstacle like any other. The ego (``controlled_vehicles``) is never removed.
+
+    The clock is the env's own (``env.unwrapped.time`` [s]); the check runs after every ``step``.
+    """
+
+    def __init__(self, env: gym.Env, after_s: float):
+        super().__init__(env)
+        if not (after_s >= 0.0 and math.isfinite(after_s)):
+            raise ValueError(f"after_s must be a finite number >= 0, got {after_s!r}")
+        self.after_s = float(after_s)
+        self._crashed_at: dict[int, float] = {}  # id(vehicle) -> env time of its first crashed step [s]
+        self.towed = 0  # cars removed in this episode
+
+    def reset(self, **kwargs):
+        self._crashed_at, self.towed = {}, 0
+        return self.env.reset(**kwargs)
+
+    def step(self, action):
+        out = self.env.step(action)
+        self.tow()
+        return out
+
+    def tow(self) -> int:
+        """Remove the crashed traffic whose time is up; returns how many cars were removed."""
+        u = self.env.unwrapped
+        now = float(u.time)
+        keep, gone = [], 0
+        for v in u.road.vehicles:
+            if v.crashed and v not in u.controlled_vehicles:
+                t0 = self._crashed_at.setdefault(id(v), now)
+                if now - t0 >= self.after_s - 1e-9:
+                    self._crashed_at.pop(id(v), None)
+                    gone += 1
+                    continue
+            keep.append(v)
+        if gone:
+            u.road.vehicles = keep
+            self.towed += gone
+        return gone
+
+
 def make_env(scenario: str | ScenarioConfig, command: str | int, seed: int, traffic: float = 1.0,
              render_mode: str | None = None) -> gym.Env:
     """Build and reset the world of one episode: ``gymnasium.make`` + ``reset(seed=seed)``.
@@ -385,7 +440,8 @@ def make_env(scenario: str | ScenarioConfig, command: str | int, seed: int, traf
     default). The same (scenario, command, seed, traffic) gives the same world. Returns the
     gymnasium env (use ``env.unwrapped`` for the road and vehicles); its ego is
     ``env.unwrapped.vehicle``, a plain kinematic ``Vehicle`` driven by normalized
-    ``[a / 5, delta / (pi/4)]`` actions.
+    ``[a / 5, delta / (pi/4)]`` actions. Crashed traffic is towed away after the scenario's
+    ``tow_crashed_after_s`` (:class:`TowCrashedTraffic`; None: never, highway-env's own behaviour).
     """
     sc = get_scenario(scenario)
     cfg = sc.env_config(command, seed, traffic)
@@ -400,6 +456,8 @@ def make_env(scenario: str | ScenarioConfig, command: str | int, seed: int, traf
     if traffic <= 0.0:  # intersection-v0 always spawns its "challenger"
         u = env.unwrapped
         u.road.vehicles = [v for v in u.road.vehicles if v in u.controlled_vehicles]
+    if sc.tow_crashed_after_s is not None:
+        env = TowCrashedTraffic(env, sc.tow_crashed_after_s)
     return env
 
 
