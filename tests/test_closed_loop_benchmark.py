@@ -128,3 +128,19 @@ def test_planner_config_overrides():
                      (["repair_px=abc"], "finite number"), (["mpc.horizon=null"], "cannot be null")):
         with pytest.raises(ValueError, match=msg):
             PlannerConfig().with_overrides(bad)
+
+
+def test_keep_crashed_is_recorded_and_the_two_worlds_do_not_merge(tmp_path):
+    common = ["--commands", "go_straight", "--seeds", "0", "--planners", "expert", "--max-steps", "3",
+              "--no-plots", "--quiet", "--torch-threads", "0"]
+    assert main(common + ["--json", str(tmp_path / "towed.json")]) == 0
+    assert main(common + ["--json", str(tmp_path / "kept.json"), "--keep-crashed"]) == 0
+    towed = json.loads((tmp_path / "towed.json").read_text())
+    kept = json.loads((tmp_path / "kept.json").read_text())
+    assert towed["config"]["keep_crashed"] is False and kept["config"]["keep_crashed"] is True
+    assert towed["config"]["scenarios"]["intersection"]["tow_crashed_after_s"] == 5.0
+    assert towed["episodes"][0]["config"]["tow_crashed_after_s"] == 5.0
+    assert kept["episodes"][0]["config"]["tow_crashed_after_s"] is None
+    assert towed["episodes"][0]["towed_vehicles"] == 0
+    with pytest.raises(ValueError, match="keep-crashed"):
+        merge([str(tmp_path / "towed.json"), str(tmp_path / "kept.json")])
