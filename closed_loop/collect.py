@@ -64,6 +64,14 @@ class CollectConfig:
     lane_change_delay_s: tuple[float, float] = (0.0, 1.5)
     label: LabelConfig = field(default_factory=LabelConfig)
     camera: FrontCameraConfig = field(default_factory=FrontCameraConfig)
+    # m/s: the yield labels' gap check (FrameDecisions) assumes the ego crosses the junction no
+    # faster than this (None: the scenario's cruise speed, the expert's crossing)
+    yield_label_crossing_speed_mps: float | None = None
+
+    def __post_init__(self) -> None:
+        v = self.yield_label_crossing_speed_mps
+        if v is not None and not (v > 0.0 and math.isfinite(v)):
+            raise ValueError(f"yield_label_crossing_speed_mps must be a finite speed > 0 m/s or None, got {v!r}")
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -115,7 +123,7 @@ def run_episode(index: int, cfg: CollectConfig, out_dir: str) -> dict:
     horizon = int(math.ceil(cfg.label.horizon_s / dt))
     n_others = others_steps(cfg.label, dt)
     poses, speeds, actions, frames, snaps = [], [], [], [], []
-    decisions = FrameDecisions.start(env, command, sc)
+    decisions = FrameDecisions.start(env, command, sc, cfg.yield_label_crossing_speed_mps)
     t0 = time.perf_counter()
     status, step = None, 0
     while True:
@@ -186,12 +194,14 @@ class FrameDecisions:
         self.rows: list[tuple[str, float, float]] = []
 
     @classmethod
-    def start(cls, env, command: str, scenario) -> "FrameDecisions":
+    def start(cls, env, command: str, scenario, crossing_speed_mps: float | None = None) -> "FrameDecisions":
+        """crossing_speed_mps: the gap check's top crossing speed (m/s; None: the scenario's cruise
+        speed; CollectConfig.yield_label_crossing_speed_mps)."""
         from closed_loop.oracle import CorridorOracle, OracleConfig
 
         oracle = None
         if scenario.scenario_class == "intersection":
-            oracle = CorridorOracle(env, command, scenario, OracleConfig())
+            oracle = CorridorOracle(env, command, scenario, OracleConfig(crossing_speed_mps=crossing_speed_mps))
         return cls(oracle)
 
     def record(self, env, expert) -> None:
@@ -446,6 +456,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--conflict-window", type=float, default=LabelConfig.conflict_window_s, metavar="S",
                     help="also cut each label where another vehicle will be within S s after the ego "
                          "(perception.labels; 0: the paper's label, default %(default)s)")
+    ap.add_argument("--yield-label-crossing-speed", type=float, default=None, metavar="V",
+                    help="the yield labels' gap check assumes the ego crosses a junction at <= V m/s "
+                         "(default: the scenario's cruise speed, the expert's crossing)")
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
     if args.conflict_window < 0:
@@ -454,7 +467,8 @@ def main(argv: list[str] | None = None) -> int:
         cfg = CollectConfig(seed=args.seed, commands=parse_commands(args.commands), traffic=args.traffic,
                             randomize_appearance=args.randomize_appearance,
                             lane_change_delay_s=tuple(args.lane_change_delay),
-                            label=LabelConfig(conflict_window_s=args.conflict_window))
+                            label=LabelConfig(conflict_window_s=args.conflict_window),
+                            yield_label_crossing_speed_mps=args.yield_label_crossing_speed)
         m = collect(args.out, args.episodes, cfg, workers=args.workers, progress=not args.quiet)
     except ValueError as e:
         print(f"collect: error: {e}", file=sys.stderr)

@@ -165,7 +165,7 @@ def run_episode(index: int, cfg: DaggerConfig, out_dir: str) -> dict:
     n_others = others_steps(cc.label, dt)
     limit = int(min(cfg.max_steps, sc.max_steps) if cfg.max_steps else sc.max_steps)
     frames, steps, poses, speeds, actions, futures, others = [], [], [], [], [], [], []
-    decisions = FrameDecisions.start(env, command, sc)
+    decisions = FrameDecisions.start(env, command, sc, cc.yield_label_crossing_speed_mps)
     branch_crashed = branch_braked = 0
     expert_steps = fallbacks = 0
     t0 = time.perf_counter()
@@ -269,6 +269,9 @@ def main(argv: list[str] | None = None) -> int:
                          "(perception.labels; 0: the paper's label, default %(default)s)")
     ap.add_argument("--stationary-stride", type=int, default=CollectConfig.stationary_stride,
                     help="log every n-th step while the ego stands (a waiting car's frames are near copies)")
+    ap.add_argument("--yield-label-crossing-speed", type=float, default=None, metavar="V",
+                    help="the yield labels' gap check assumes the ego crosses a junction at <= V m/s "
+                         "(default: the scenario's cruise speed, the expert's crossing)")
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
     if args.conflict_window < 0:
@@ -279,7 +282,8 @@ def main(argv: list[str] | None = None) -> int:
         cc = CollectConfig(seed=args.seed, commands=parse_commands(args.commands), traffic=args.traffic,
                            randomize_appearance=args.randomize_appearance,
                            label=LabelConfig(conflict_window_s=args.conflict_window),
-                           stationary_stride=args.stationary_stride)
+                           stationary_stride=args.stationary_stride,
+                           yield_label_crossing_speed_mps=args.yield_label_crossing_speed)
         cfg = DaggerConfig(collect=cc, checkpoint=args.checkpoint, beta=args.beta, max_steps=args.max_steps,
                            branch_brake_alternative=not args.no_brake_alternative)
         m = dagger(args.out, args.episodes, cfg, workers=args.workers, progress=not args.quiet)

@@ -61,6 +61,10 @@ class OracleConfig:
     predict_inflate_m: float = 0.3  # sweeps are this much wider than the vehicle on each side
     time_margin_s: float = 1.0  # occupancy windows closer than this are a conflict
     go_accel: float = 2.0  # m/s^2 the ego's occupancy window assumes
+    # m/s: the top speed of the ego's occupancy window (None: the scenario's cruise speed, the
+    # expert's way of crossing); lower models a car that crosses slower (the yield labels of a
+    # learned planner, collect/dagger --yield-label-crossing-speed)
+    crossing_speed_mps: float | None = None
     commit_decel: float = 4.5  # m/s^2: a conflict the ego cannot stop before any more is ignored
     gate_overshoot_m: float = 1.0  # intersection: the ego still yields at the line this far past it
     stop_line_offset_m: float = 1.5  # ... with its front bumper this far before it
@@ -423,8 +427,10 @@ class CorridorOracle:
                 vo = max(float(v.speed), 0.1)
                 t_o_in = max(float(o.min()) - v.LENGTH / 2, 0.0) / vo
                 t_o_out = (float(o.max()) + v.LENGTH / 2) / vo
-                t_e_in = _time_to_cover(float(e.min()) - half_l, v_e, c.go_accel, self.cruise_speed)
-                t_e_out = _time_to_cover(float(e.max()) + half_l, v_e, c.go_accel, self.cruise_speed)
+                v_top = self.cruise_speed if c.crossing_speed_mps is None else min(self.cruise_speed,
+                                                                                    c.crossing_speed_mps)
+                t_e_in = _time_to_cover(float(e.min()) - half_l, v_e, c.go_accel, v_top)
+                t_e_out = _time_to_cover(float(e.max()) + half_l, v_e, c.go_accel, v_top)
                 if t_e_in > t_o_out + c.time_margin_s or t_o_in > t_e_out + c.time_margin_s:
                     continue  # no conflict: one clears it before the other arrives
                 s_here = max(float(e.min()) - c.cut_margin_m, 0.0)

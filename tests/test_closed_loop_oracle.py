@@ -102,3 +102,30 @@ def test_intersection_route_corridor_turns_left():
     assert keep.sum() > 10 and shapely.contains_xy(poly.buffer(1e-6), p[keep, 0], p[keep, 1]).all()
     assert cor.centre[-1, 1] > 10.0  # it turns to the left (y_ego > 0)
     env.close()
+
+
+def test_a_slower_crossing_makes_the_yield_labels_gap_check_wait_where_the_experts_goes():
+    """FrameDecisions' gap check with the ego crossing at <= 4 m/s (a car slower than the expert)
+    yields on go_straight seed 1 at steps 23-28, where the expert's 9 m/s crossing goes, and never
+    goes where that one waits."""
+    import math
+
+    from closed_loop.collect import CollectConfig, FrameDecisions
+    from closed_loop.expert import Expert
+
+    sc = SCENARIOS["intersection"]
+    env = make_env(sc, "go_straight", 1)
+    ex = Expert(env, "go_straight", sc)
+    fast, slow = FrameDecisions.start(env, "go_straight", sc), FrameDecisions.start(env, "go_straight", sc, 4.0)
+    assert fast.oracle.cfg.crossing_speed_mps is None and slow.oracle.cfg.crossing_speed_mps == 4.0
+    for _ in range(30):
+        env.step(ex.act())
+        fast.record(env, ex)
+        slow.record(env, ex)
+    env.close()
+    waits_fast = [not math.isnan(r[2]) for r in fast.rows]
+    waits_slow = [not math.isnan(r[2]) for r in slow.rows]
+    assert not any(waits_fast)
+    assert [i for i, w in enumerate(waits_slow) if w] == [23, 24, 25, 26, 27, 28]
+    with pytest.raises(ValueError, match="yield_label_crossing_speed_mps"):
+        CollectConfig(yield_label_crossing_speed_mps=0.0)
