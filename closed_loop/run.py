@@ -361,6 +361,8 @@ def summary_lines(rec: dict) -> list[str]:
         f"progress: {rec['progress_m']:.1f} m, mean speed {rec['mean_speed_mps']:.1f} m/s, jerk rms {f(rec['jerk_rms_mps3'])} m/s^3",
         f"planner latency: p50 {f(lat['p50'])} ms, p95 {f(lat['p95'])} ms, max {f(lat['max'])} ms (wall clock)",
         f"fallbacks: {rec['fallbacks']} of {rec['steps']} steps ({fb})",
+        f"crashed traffic towed: {rec.get('towed_vehicles', 0)} car(s)" + (
+            f" (after {c['tow_crashed_after_s']:g} s)" if c.get("tow_crashed_after_s") is not None else " (kept: --keep-crashed)"),
     ]
 
 

@@ -35,8 +35,9 @@ def test_run_writes_json_and_plot(tmp_path, capsys, planner, command):
     assert (tmp_path / "ep_trajectories.png").stat().st_size > 1000
     text = capsys.readouterr().out
     for word in ("outcome:", "collision:", "footprint off-road:", "command completed:", "min time-to-collision:",
-                 "planner latency: p50", "fallbacks:"):
+                 "planner latency: p50", "fallbacks:", "crashed traffic towed: 0 car(s) (after 5 s)"):
         assert word in text
+    assert rec["config"]["tow_crashed_after_s"] == 5.0 and rec["towed_vehicles"] == 0
     if planner == "oracle":
         assert rec["plans"] and len(rec["plans"][0]["xy"]) > 2  # planned trajectories for the plot
 
