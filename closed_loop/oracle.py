@@ -396,6 +396,8 @@ class CorridorOracle:
             if s_here < s_cut:
                 s_cut, cut_by, cut_kind = s_here, idx, "footprint"
         v_e = max(float(ego.speed), 0.0)
+        # the top speed of the ego's occupancy window
+        v_top = self.cruise_speed if c.crossing_speed_mps is None else min(self.cruise_speed, c.crossing_speed_mps)
         gate = None  # intersection: predicted conflicts are yielded to at the stop line
         predict = c.predict_s > 0
         if predict and self.stop_line_s is not None:
@@ -427,8 +429,6 @@ class CorridorOracle:
                 vo = max(float(v.speed), 0.1)
                 t_o_in = max(float(o.min()) - v.LENGTH / 2, 0.0) / vo
                 t_o_out = (float(o.max()) + v.LENGTH / 2) / vo
-                v_top = self.cruise_speed if c.crossing_speed_mps is None else min(self.cruise_speed,
-                                                                                    c.crossing_speed_mps)
                 t_e_in = _time_to_cover(float(e.min()) - half_l, v_e, c.go_accel, v_top)
                 t_e_out = _time_to_cover(float(e.max()) + half_l, v_e, c.go_accel, v_top)
                 if t_e_in > t_o_out + c.time_margin_s or t_o_in > t_e_out + c.time_margin_s:

@@ -224,6 +224,13 @@ INTERSECTION_DESTINATIONS: dict[str, str] = {"turn_left": "o1", "go_straight": "
 LANE_CHANGE_OFFSET: dict[str, int] = {"follow_lane": 0, "change_lane_left": -1, "change_lane_right": +1}
 
 
+def _check_tow_delay(after_s: float, what: str) -> float:
+    """A towing delay [s] -> float; raises ValueError naming `what` unless finite and >= 0."""
+    if not (after_s >= 0.0 and math.isfinite(after_s)):
+        raise ValueError(f"{what} must be a finite number >= 0, got {after_s!r}")
+    return float(after_s)
+
+
 @dataclass(frozen=True)
 class ScenarioConfig:
     """One scenario: a highway-env world, its configuration and its episode limits.
@@ -264,10 +271,8 @@ class ScenarioConfig:
                              f"is not a multiple of policy_frequency {self.policy_frequency}")
         for c in self.commands:
             command_id(c)  # raises on an unknown name
-        if self.tow_crashed_after_s is not None and not (self.tow_crashed_after_s >= 0.0
-                                                         and math.isfinite(self.tow_crashed_after_s)):
-            raise ValueError(f"scenario {self.name!r}: tow_crashed_after_s must be a finite number >= 0 "
-                             f"or None, got {self.tow_crashed_after_s!r}")
+        if self.tow_crashed_after_s is not None:
+            _check_tow_delay(self.tow_crashed_after_s, f"scenario {self.name!r}: tow_crashed_after_s (or None)")
 
     @property
     def dt(self) -> float:
@@ -398,9 +403,7 @@ class TowCrashedTraffic(gym.Wrapper):
 
     def __init__(self, env: gym.Env, after_s: float):
         super().__init__(env)
-        if not (after_s >= 0.0 and math.isfinite(after_s)):
-            raise ValueError(f"after_s must be a finite number >= 0, got {after_s!r}")
-        self.after_s = float(after_s)
+        self.after_s = _check_tow_delay(after_s, "after_s")
         self._crashed_at: dict[int, float] = {}  # id(vehicle) -> env time of its first crashed step [s]
         self.towed = 0  # cars removed in this episode
 
