@@ -30,11 +30,16 @@ def bench(data_dirs, checkpoint=None, threshold: float | None = None, batch: int
         raise ValueError(f"{checkpoint or DEFAULT_CHECKPOINT} has no yield head")
     thr = float(pol.yield_head.config.threshold if threshold is None else threshold)
     # every episode is scored: a split with no validation episodes
-    cfg = YieldTrainConfig(val_every_nth_episode=10 ** 9)
+    # (a head with an earlier image gets the data's prev_image, whose lag must be the head's)
+    lag = pol.yield_history_lag_s
+    cfg = YieldTrainConfig(val_every_nth_episode=10 ** 9, history=lag is not None)
     probs, stops, targets, cmds = [], [], [], []
-    for _, img, cmd, speed, stop in _episodes(data_dirs, cfg):
+    for _, img, cmd, speed, stop, prev, data_lag in _episodes(data_dirs, cfg):
+        if lag is not None and abs(data_lag - lag) > 1e-6:
+            raise ValueError(f"the data's earlier images are {data_lag} s before, the head's {lag} s")
         for i in range(0, len(img), batch):
-            p, s = pol.predict_yield(img[i:i + batch], [int(c) for c in cmd[i:i + batch]], speed[i:i + batch])
+            p, s = pol.predict_yield(img[i:i + batch], [int(c) for c in cmd[i:i + batch]], speed[i:i + batch],
+                                     None if prev is None else prev[i:i + batch])
             probs.append(p)
             stops.append(s)
         targets.append(stop)

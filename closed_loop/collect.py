@@ -67,11 +67,19 @@ class CollectConfig:
     # m/s: the yield labels' gap check (FrameDecisions) assumes the ego crosses the junction no
     # faster than this (None: the scenario's cruise speed, the expert's crossing)
     yield_label_crossing_speed_mps: float | None = None
+    # also store, for every logged frame, the front camera's image of this many policy steps before
+    # it (`prev_image`, and its step `prev_step`; the episode's first image where the episode is
+    # younger): what a yield head that sees the cross traffic move trains on
+    # (perception.yield_head, YieldHeadConfig.history_lag_s). 0: none
+    history_lag_steps: int = 0
 
     def __post_init__(self) -> None:
         v = self.yield_label_crossing_speed_mps
         if v is not None and not (v > 0.0 and math.isfinite(v)):
             raise ValueError(f"yield_label_crossing_speed_mps must be a finite speed > 0 m/s or None, got {v!r}")
+        lag = self.history_lag_steps
+        if isinstance(lag, bool) or not isinstance(lag, (int, np.integer)) or lag < 0:
+            raise ValueError(f"history_lag_steps must be an integer >= 0 (policy steps), got {lag!r}")
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -124,6 +132,7 @@ def run_episode(index: int, cfg: CollectConfig, out_dir: str) -> dict:
     n_others = others_steps(cfg.label, dt)
     poses, speeds, actions, frames, snaps = [], [], [], [], []
     decisions = FrameDecisions.start(env, command, sc, cfg.yield_label_crossing_speed_mps)
+    history = ImageHistory(cfg.history_lag_steps)
     t0 = time.perf_counter()
     status, step = None, 0
     while True:
@@ -133,8 +142,12 @@ def run_episode(index: int, cfg: CollectConfig, out_dir: str) -> dict:
         speeds.append(float(ego.speed))
         k = stride * (cfg.stationary_stride if ego.speed < cfg.stationary_speed else 1)
         log = step % k == 0
+        if log or history.lag:
+            frame = cam.render(u.road, ego)
+            history.push(step, frame.image)
         if log:
-            frames.append((step, cam.render(u.road, ego)))
+            frames.append((step, frame))
+            history.keep()
         a = expert.act()
         actions.append(a)
         if log:
@@ -172,7 +185,39 @@ def run_episode(index: int, cfg: CollectConfig, out_dir: str) -> dict:
     return write_labelled_episode(out_dir, name, cam, cfg, [f for _, f in frames], steps_logged,
                                   poses_a[steps_logged], np.asarray(speeds)[steps_logged],
                                   np.asarray(actions)[steps_logged], future, command, dt, summary,
-                                  {"frame_stride": stride, "camera": cam_cfg.to_dict()}, others, decisions)
+                                  {"frame_stride": stride, "camera": cam_cfg.to_dict(),
+                                   "history_lag_steps": int(cfg.history_lag_steps)}, others, decisions,
+                                  history.arrays())
+
+
+class ImageHistory:
+    """The earlier images of the logged frames (CollectConfig.history_lag_steps): `push(step, image)`
+    every step (lag > 0) or logged step, `keep()` at a logged step, `arrays()` -> {"prev_image"
+    (T, H, W, 3) uint8, "prev_step" (T,)} or None when lag is 0."""
+
+    def __init__(self, lag: int):
+        self.lag = int(lag)
+        self._recent: list[tuple[int, np.ndarray]] = []
+        self.images: list[np.ndarray] = []
+        self.steps: list[int] = []
+
+    def push(self, step: int, image: np.ndarray) -> None:
+        if not self.lag:
+            return
+        self._recent.append((int(step), image))
+        del self._recent[:-(self.lag + 1)]
+
+    def keep(self) -> None:
+        if not self.lag:
+            return
+        s, im = self._recent[0]  # lag steps back, or the episode's first step
+        self.steps.append(s)
+        self.images.append(im)
+
+    def arrays(self) -> dict[str, np.ndarray] | None:
+        if not self.lag:
+            return None
+        return {"prev_image": np.stack(self.images), "prev_step": np.asarray(self.steps, np.int64)}
 
 
 class FrameDecisions:
@@ -231,7 +276,8 @@ def write_labelled_episode(out_dir: str | os.PathLike, name: str, cam: FrontCame
                            action: np.ndarray, future_pose: np.ndarray, command: str, dt: float,
                            summary: dict, extra_meta: dict | None = None,
                            others: list[tuple[np.ndarray, np.ndarray]] | None = None,
-                           decisions: "FrameDecisions | None" = None) -> dict:
+                           decisions: "FrameDecisions | None" = None,
+                           history: dict[str, np.ndarray] | None = None) -> dict:
     """Label the logged frames and write the episode file (perception.data format) and its summary,
     atomically. frames: the front camera's frames; steps: their policy steps; ego_pose (T, 3) and
     future_pose (T, F, 3): ISO world poses [m, rad] of the ego at each frame and at t + dt .. t + F dt
@@ -240,8 +286,8 @@ def write_labelled_episode(out_dir: str | os.PathLike, name: str, cam: FrontCame
     (closed_loop.frames.others_relative: poses (S, M, 3) in the frame's ego frame, sizes (M, 2)),
     stored as `other_future_pose` / `other_size` and read by the conflict cut; decisions: per frame,
     the yield decisions at the frame's state (FrameDecisions: `expert_state`, `expert_stop_m`,
-    `yield_stop_m`). Returns the summary
-    with the label figures added."""
+    `yield_stop_m`); history: ImageHistory.arrays() (`prev_image`, `prev_step`) or None. Returns the
+    summary with the label figures added."""
     H, W = cam.H, cam.W
     T = len(frames)
     M = max([len(f.footprints) for f in frames] + [1])
@@ -276,6 +322,11 @@ def write_labelled_episode(out_dir: str | os.PathLike, name: str, cam: FrontCame
         raise ValueError("the conflict cut (LabelConfig.conflict_window_s > 0) needs the other vehicles' futures")
     if decisions is not None:
         arr.update(decisions.arrays(T))
+    if history is not None:
+        if len(history["prev_image"]) != T or history["prev_image"].shape[1:] != arr["image"].shape[1:]:
+            raise ValueError(f"history: one earlier image per frame {arr['image'].shape}, got "
+                             f"{history['prev_image'].shape}")
+        arr.update(history)
     stats = {"obstacle_overlap": [], "offroad_overlap": [], "contour_iou": []}
     for j, f in enumerate(frames):
         m = len(f.footprints)
@@ -459,6 +510,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--yield-label-crossing-speed", type=float, default=None, metavar="V",
                     help="the yield labels' gap check assumes the ego crosses a junction at <= V m/s "
                          "(default: the scenario's cruise speed, the expert's crossing)")
+    ap.add_argument("--history-lag", type=int, default=0, metavar="STEPS",
+                    help="also store each logged frame's image from STEPS policy steps earlier (prev_image: "
+                         "what a yield head that sees motion trains on; default 0: none)")
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
     if args.conflict_window < 0:
@@ -468,7 +522,8 @@ def main(argv: list[str] | None = None) -> int:
                             randomize_appearance=args.randomize_appearance,
                             lane_change_delay_s=tuple(args.lane_change_delay),
                             label=LabelConfig(conflict_window_s=args.conflict_window),
-                            yield_label_crossing_speed_mps=args.yield_label_crossing_speed)
+                            yield_label_crossing_speed_mps=args.yield_label_crossing_speed,
+                            history_lag_steps=args.history_lag)
         m = collect(args.out, args.episodes, cfg, workers=args.workers, progress=not args.quiet)
     except ValueError as e:
         print(f"collect: error: {e}", file=sys.stderr)

@@ -45,8 +45,9 @@ import numpy as np
 from perception.data import MANIFEST, atomic_write_json
 from perception.labels import LabelConfig
 
-from closed_loop.collect import (CollectConfig, FrameDecisions, build_manifest, check_run_args, episode_job, lane_change_delay,
-                                 others_steps, parse_commands, prepare_output, run_episodes, write_labelled_episode)
+from closed_loop.collect import (CollectConfig, FrameDecisions, ImageHistory, build_manifest, check_run_args,
+                                 episode_job, lane_change_delay, others_steps, parse_commands, prepare_output,
+                                 run_episodes, write_labelled_episode)
 from closed_loop.frames import others_relative, others_world, vehicle_world_pose
 from closed_loop.front_camera import FrontCamera
 
@@ -166,6 +167,7 @@ def run_episode(index: int, cfg: DaggerConfig, out_dir: str) -> dict:
     limit = int(min(cfg.max_steps, sc.max_steps) if cfg.max_steps else sc.max_steps)
     frames, steps, poses, speeds, actions, futures, others = [], [], [], [], [], [], []
     decisions = FrameDecisions.start(env, command, sc, cc.yield_label_crossing_speed_mps)
+    history = ImageHistory(cc.history_lag_steps)
     branch_crashed = branch_braked = 0
     expert_steps = fallbacks = 0
     t0 = time.perf_counter()
@@ -173,6 +175,7 @@ def run_episode(index: int, cfg: DaggerConfig, out_dir: str) -> dict:
     for step in range(limit):
         ego = u.vehicle
         frame = cam.render(u.road, ego)
+        history.push(step, frame.image)
         k = stride * (cc.stationary_stride if ego.speed < cc.stationary_speed else 1)
         if step % k == 0:
             pose = vehicle_world_pose(ego)
@@ -184,6 +187,7 @@ def run_episode(index: int, cfg: DaggerConfig, out_dir: str) -> dict:
                     branch_braked += 1
             others.append(others_relative(snaps, pose, cam_cfg.render_range_m))
             frames.append(frame)
+            history.keep()
             steps.append(step)
             poses.append(pose)
             speeds.append(float(ego.speed))
@@ -217,8 +221,10 @@ def run_episode(index: int, cfg: DaggerConfig, out_dir: str) -> dict:
     return write_labelled_episode(out_dir, name, cam, cc, frames, steps, np.asarray(poses), np.asarray(speeds),
                                   np.asarray(actions), np.stack(futures), command, dt, summary,
                                   {"frame_stride": stride, "camera": cam_cfg.to_dict(),
+                                   "history_lag_steps": int(cc.history_lag_steps),
                                    "dagger": {"checkpoint": str(planner.checkpoint), "beta": cfg.beta,
-                                              "planner": planner.describe()}}, others, decisions)
+                                              "planner": planner.describe()}}, others, decisions,
+                                  history.arrays())
 
 
 def dagger(out_dir: str | os.PathLike, episodes: int, cfg: DaggerConfig, workers: int = 1,
@@ -272,6 +278,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--yield-label-crossing-speed", type=float, default=None, metavar="V",
                     help="the yield labels' gap check assumes the ego crosses a junction at <= V m/s "
                          "(default: the scenario's cruise speed, the expert's crossing)")
+    ap.add_argument("--history-lag", type=int, default=0, metavar="STEPS",
+                    help="also store each logged frame's image from STEPS policy steps earlier (prev_image: "
+                         "what a yield head that sees motion trains on; default 0: none)")
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
     if args.conflict_window < 0:
@@ -283,7 +292,8 @@ def main(argv: list[str] | None = None) -> int:
                            randomize_appearance=args.randomize_appearance,
                            label=LabelConfig(conflict_window_s=args.conflict_window),
                            stationary_stride=args.stationary_stride,
-                           yield_label_crossing_speed_mps=args.yield_label_crossing_speed)
+                           yield_label_crossing_speed_mps=args.yield_label_crossing_speed,
+                           history_lag_steps=args.history_lag)
         cfg = DaggerConfig(collect=cc, checkpoint=args.checkpoint, beta=args.beta, max_steps=args.max_steps,
                            branch_brake_alternative=not args.no_brake_alternative)
         m = dagger(args.out, args.episodes, cfg, workers=args.workers, progress=not args.quiet)

@@ -41,6 +41,7 @@ import numpy as np
 from closed_loop.frames import vehicle_world_pose
 from closed_loop.oracle import CorridorOracle, OracleConfig
 from closed_loop.scenarios import get_scenario
+from corridor_planner.yield_stop import YieldHistory
 from perception.commands import command_name
 from perception.geometry import world_to_ego, wrap_angle
 
@@ -385,9 +386,13 @@ class ContourDiffPlanner(_MPCPlanner):
         want_y = (self.yield_source is None and pc.yield_stop.enabled and self.policy.has_yield_head
                   and context_of(self.scenario) in pc.yield_stop.contexts)
         speed = float(self.env.unwrapped.vehicle.speed)
+        lag = self.policy.yield_history_lag_s if want_y else None
+        now = self.step_index * self.scenario.dt
+        prev = None if lag is None else self.yield_history.earlier(now, lag)
         r = self.policy.predict(image, command, k=self.k, sampler=self.sampler, steps=self.steps,
                                 templates=self.templates, seed=seed, return_obstacles=want,
-                                yield_speed=speed if want_y else None)
+                                yield_speed=speed if want_y else None,
+                                **({} if prev is None else {"yield_history": prev}))
         r = r if isinstance(r, tuple) else (r,)
         self.last_contours = r[0][0]
         if not (want or want_y):
@@ -395,12 +400,15 @@ class ContourDiffPlanner(_MPCPlanner):
         mask = r[1][0] > self.cp.obstacle_threshold(self.policy) if want else None
         yld = None
         if want_y:
-            p, st = r[-1]
+            p, st, f8 = r[-1]
             yld = (float(p[0]), float(st[0]))
+            if lag is not None:
+                self.yield_history.push(now, f8, lag)
         return r[0][0], mask, yld
 
     def _reset(self, env) -> None:
         self.cp = self._make_cp(self.rig, self._source)
+        self.yield_history = YieldHistory()  # a yield head with an earlier image: the features of earlier steps
         self.expert = self.yield_oracle = None
         if self.yield_source == "expert":
             from closed_loop.expert import Expert

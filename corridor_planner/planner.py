@@ -66,7 +66,7 @@ from corridor_planner.mpc import MPC, MPCConfig, MPCResult, footprint_violation,
 from corridor_planner.obstacle_stop import ObstacleStopConfig, obstacle_stop_lengths
 from corridor_planner.obstacle_tracks import (ObstacleTrackConfig, ObstacleTracker, crossing_stop_lengths,
                                               detect_obstacles)
-from corridor_planner.yield_stop import YieldGate, YieldStopConfig
+from corridor_planner.yield_stop import YieldGate, YieldHistory, YieldStopConfig
 from perception.camera import CameraRig, default_rig
 from perception.commands import COMMANDS, command_id
 from perception.contour import N_POINTS
@@ -318,6 +318,8 @@ class CorridorPlanner:
         self.ground_memory = GroundMemory(config.ground_memory)
         self.tracker = ObstacleTracker(config.obstacle_tracks)
         self.yield_gate = YieldGate(config.yield_stop)
+        self.yield_history = YieldHistory()
+        self._clock_s: float | None = None  # time of the current plan() call since the first, s
 
     # ---- the model ------------------------------------------------------------------------------
     def _adopt_policy_rig(self):
@@ -361,6 +363,9 @@ class CorridorPlanner:
         self.last_obstacle_mask = None
         self.last_yield = None
         seed = cfg.seed + self._frame
+        lag = getattr(pol, "yield_history_lag_s", None) if want_yield else None
+        now = self._clock_s or 0.0
+        prev = None if lag is None else self.yield_history.earlier(now, lag)
         n_tpl = cfg.template_samples
         out = []
         threads = None
@@ -372,12 +377,15 @@ class CorridorPlanner:
         try:
             if cfg.k - n_tpl > 0:
                 r = pol.predict(image, command, k=cfg.k - n_tpl, sampler=cfg.sampler, steps=cfg.steps,
-                                seed=seed, return_obstacles=want_obs, yield_speed=speed if want_yield else None)
+                                seed=seed, return_obstacles=want_obs, yield_speed=speed if want_yield else None,
+                                **({} if prev is None else {"yield_history": prev}))
                 r = r if isinstance(r, tuple) else (r,)
                 if want_obs:
                     self.last_obstacle_mask = r[1][0] > self.obstacle_threshold(pol)
                 if want_yield:
                     self.last_yield = (float(r[-1][0][0]), float(r[-1][1][0]))
+                    if lag is not None:
+                        self.yield_history.push(now, r[-1][2], lag)
                 out.append(r[0][0])
             if n_tpl > 0:  # all samples from templates: this pass gives the mask
                 need = want_obs and self.last_obstacle_mask is None
@@ -387,9 +395,14 @@ class CorridorPlanner:
                 r = r if isinstance(r, tuple) else (r,)
                 if need:
                     self.last_obstacle_mask = r[1][0] > self.obstacle_threshold(pol)
-                if need_y:  # the template pass has no command token: the head gets the command itself
+                if need_y and lag is None:  # the template pass has no command token: the head gets the command
                     p, st = pol.predict_yield(image, command, speed)
                     self.last_yield = (float(p[0]), float(st[0]))
+                elif need_y:  # ... and a head with history needs this image's features kept
+                    r_y = pol.predict(image, command, k=1, steps=1, seed=seed, yield_speed=speed,
+                                      **({} if prev is None else {"yield_history": prev}))
+                    self.last_yield = (float(r_y[-1][0][0]), float(r_y[-1][1][0]))
+                    self.yield_history.push(now, r_y[-1][2], lag)
                 out.append(r[0][0])
         finally:
             if threads is not None:
@@ -429,6 +442,8 @@ class CorridorPlanner:
         self.ground_memory.reset()
         self.tracker.reset()
         self.yield_gate.reset()
+        self.yield_history.reset()
+        self._clock_s = None
 
     # ---- validation ---------------------------------------------------------------------------
     def validate_image(self, image) -> np.ndarray:
@@ -482,7 +497,9 @@ class CorridorPlanner:
         image = self.validate_image(image)
         self.validate_speed(speed)
         # the command to sample and plan for (a lane change already carried out keeps the lane)
-        self._lane_change, planned = self._lane_change_step(cmd, self._motion(self._elapsed(elapsed_s), ego_motion))
+        elapsed = self._elapsed(elapsed_s)
+        self._lane_change, planned = self._lane_change_step(cmd, self._motion(elapsed, ego_motion))
+        self._clock_s = 0.0 if self._clock_s is None else self._clock_s + elapsed
         t1 = time.perf_counter()
         obstacle_mask = None
         yld = None

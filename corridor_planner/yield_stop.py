@@ -16,7 +16,11 @@ Resuming (`YieldGate`, one per planner): a car that waits at the line starts aga
 speeds, so the decision flickers while cross traffic passes; a car that starts on one flicker
 creeps over the line and is committed before the next.
 
-Frames and units: ego frame, metres, m/s.
+History (`YieldHistory`, one per planner): a head that compares the image with the one
+`history_lag_s` before (perception.yield_head) gets the features of the earlier call closest to
+that age; the planner keeps them, so no image is encoded twice.
+
+Frames and units: ego frame, metres, m/s, seconds.
 """
 from __future__ import annotations
 
@@ -24,7 +28,7 @@ from dataclasses import asdict, dataclass
 
 from perception.labels import EGO_LENGTH
 
-__all__ = ["YieldGate", "YieldStopConfig", "yield_stop_line"]
+__all__ = ["YieldGate", "YieldHistory", "YieldStopConfig", "yield_stop_line"]
 
 
 @dataclass(frozen=True)
@@ -93,3 +97,37 @@ class YieldGate:
                 return max(float(stop_m), 0.0), "hold"
         self.waiting, self.calm = False, 0
         return None, why
+
+
+class YieldHistory:
+    """The image features of a planner's earlier calls, for a yield head with an earlier image.
+
+    `push(t_s, features)` after each call (t_s: the call's time, s, increasing); `earlier(t_s,
+    lag_s)`: the features of the latest call at least lag_s before t_s (within tol_s), else of the
+    oldest call kept (an episode younger than the lag: the data's earlier image is then the
+    episode's first), None before any call. Calls older than what the lag needs are dropped."""
+
+    def __init__(self, tol_s: float = 0.05):
+        self.tol_s = float(tol_s)
+        self.reset()
+
+    def reset(self) -> None:
+        self._items: list[tuple[float, object]] = []
+
+    def earlier(self, t_s: float, lag_s: float):
+        if not self._items:
+            return None
+        best = None
+        for t, f in self._items:
+            if t_s - t >= lag_s - self.tol_s:
+                best = f
+        return self._items[0][1] if best is None else best
+
+    def push(self, t_s: float, features, lag_s: float) -> None:
+        if self._items and t_s < self._items[-1][0]:
+            raise ValueError(f"yield history: time went back ({t_s} s after {self._items[-1][0]} s)")
+        self._items.append((float(t_s), features))
+        # keep the newest call at least lag_s old (and everything after it)
+        old = [i for i, (t, _) in enumerate(self._items) if t_s - t >= lag_s - self.tol_s]
+        if old:
+            del self._items[:old[-1]]

@@ -17,8 +17,10 @@ Sampling variants (paper §III-C, §IV):
   probabilities (B, H, W), `predict_obstacles(images)` only them;
 - the yield decision: a checkpoint with a yield head (perception.yield_head) says from the same
   features whether the ego should wait at a junction and where it would stop:
-  `yield_speed=SPEED` also returns (probability (B,), stop distance (B,) m), `predict_yield`
-  only them;
+  `yield_speed=SPEED` also returns (probability (B,), stop distance (B,) m, the image features);
+  `predict_yield` only the first two. A head with `history_lag_s` also compares the image with
+  the one that long before: pass that image's features (the third element an earlier call
+  returned) as `yield_history`, or its image to `predict_yield(..., history=)`;
 - noise templates: `templates=True` starts each sample from its command's template contour
   (perception.templates: the mean of K canonical training labels), `templates=[commands...]` sample j from the template of
   commands[j % len]; forward-noised to t0 with fresh noise per sample, then denoised from t0.
@@ -116,7 +118,13 @@ class ContourDiffPolicy:
     def has_yield_head(self) -> bool:
         return self.yield_head is not None
 
-    def _yield(self, f8: torch.Tensor, command, speed) -> tuple[np.ndarray, np.ndarray]:
+    @property
+    def yield_history_lag_s(self) -> float | None:
+        """s: how long before the image the yield head's earlier image is (None: one image, or no head)."""
+        return None if self.yield_head is None else self.yield_head.config.history_lag_s
+
+    def _yield(self, f8: torch.Tensor, command, speed, f8_prev: torch.Tensor | None = None
+               ) -> tuple[np.ndarray, np.ndarray]:
         if self.yield_head is None:
             raise ValueError("this checkpoint has no yield head (train one: python -m perception.yield_head)")
         B = f8.shape[0]
@@ -125,17 +133,27 @@ class ContourDiffPolicy:
         sp = torch.as_tensor(np.broadcast_to(np.asarray(speed, dtype=np.float32), (B,)).copy())
         if not torch.isfinite(sp).all():
             raise ValueError(f"yield speed must be finite (m/s), got {speed!r}")
-        lg, stop = self.yield_head(f8, self._commands(command, B), sp)
+        if f8_prev is not None and self.yield_history_lag_s is None:
+            f8_prev = None  # a one-image head: the earlier features are not used
+        lg, stop = self.yield_head(f8, self._commands(command, B), sp, f8_prev)
         return torch.sigmoid(lg).float().numpy(), stop.float().numpy()
 
     @torch.inference_mode()
-    def predict_yield(self, images, command, speed) -> tuple[np.ndarray, np.ndarray]:
+    def predict_yield(self, images, command, speed, history=None) -> tuple[np.ndarray, np.ndarray]:
         """images (B, H, W, 3) uint8 (or one (H, W, 3)), command (name / id, or one per image),
-        speed: the ego's speed (m/s, scalar or (B,)) -> (yield probability (B,), stop distance (B,):
-        the front bumper's arc length (m) from the ego's centre along its route where it would
-        stop). The yield head (perception.yield_head; ValueError without one)."""
+        speed: the ego's speed (m/s, scalar or (B,)), history: the images `yield_history_lag_s`
+        earlier (same shape; None: none, the head compares the image with itself; ignored by a
+        one-image head) -> (yield probability (B,), stop distance (B,): the front bumper's arc
+        length (m) from the ego's centre along its route where it would stop). The yield head
+        (perception.yield_head; ValueError without one)."""
         x = self._images(images)
-        return self._yield(self._net.encode(x).f8, command, speed)
+        prev = None
+        if history is not None and self.yield_history_lag_s is not None:
+            xp = self._images(history)
+            if xp.shape != x.shape:
+                raise ValueError(f"history images are {tuple(xp.shape)}, the images {tuple(x.shape)}")
+            prev = self._net.encode(xp).f8
+        return self._yield(self._net.encode(x).f8, command, speed, prev)
 
     def _obstacle_prob(self, f8: torch.Tensor, hw: tuple[int, int]) -> torch.Tensor:
         if self.obstacle_head is None:
@@ -180,15 +198,17 @@ class ContourDiffPolicy:
     def predict(self, images, command=None, k: int | None = None, sampler: str | None = None,
                 steps: int | None = None, obstacle_masks=None, templates=None, seed: int = 0,
                 return_trajectory: bool = False, return_obstacles: bool = False,
-                timesteps: list[int] | None = None, yield_speed=None):
+                timesteps: list[int] | None = None, yield_speed=None, yield_history=None):
         """images: (B, H, W, 3) uint8 RGB (or one (H, W, 3)) -> contours (B, K, N, 2) float32 numpy,
         image-normalized coordinates; with return_obstacles, (contours, obstacle probabilities
         (B, H, W) float32), and with return_trajectory the trajectory last. obstacle_masks: (B, H, W)
         bool, or "predicted" (the obstacle head's). timesteps: an explicit DDIM
         schedule (strictly decreasing, e.g. [49, 10, 0]) instead of `steps` / the final timestep
         (DDIM from noise only). yield_speed: the ego's speed (m/s): also return the yield head's
-        (probability (B,), stop distance (B,) m) from the same image features (see predict_yield),
-        after the obstacle probabilities. See the module docstring for the options."""
+        (probability (B,), stop distance (B,) m, the image features (a tensor to pass as a later
+        call's yield_history)) from the same image features (see predict_yield), after the obstacle
+        probabilities; yield_history: the features that an earlier call returned for the image
+        `yield_history_lag_s` before (None: none). See the module docstring for the options."""
         s = self.sampling
         k = k or s.k
         sampler = sampler or s.sampler
@@ -203,7 +223,14 @@ class ContourDiffPolicy:
         m = self._net
         ctx0 = m.encode(x_img)
         ctx = m.repeat(ctx0, k)
-        yld = None if yield_speed is None else self._yield(ctx0.f8, command, yield_speed)
+        yld = None
+        if yield_speed is not None:
+            prev = None
+            if yield_history is not None:
+                prev = torch.as_tensor(yield_history)
+                if prev.shape != ctx0.f8.shape:
+                    raise ValueError(f"yield_history: features {tuple(prev.shape)}, this image's {tuple(ctx0.f8.shape)}")
+            yld = (*self._yield(ctx0.f8, command, yield_speed, prev), ctx0.f8)
         want_pred = isinstance(obstacle_masks, str)
         if want_pred and obstacle_masks != "predicted":
             raise ValueError(f"obstacle_masks must be an array or 'predicted', got {obstacle_masks!r}")

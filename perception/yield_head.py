@@ -12,6 +12,12 @@ when it lets the ego go) from the stride-8 feature map the contour denoiser alre
     where a car is decides) ++ one-hot command ++ speed / speed_scale -> MLP -> (yield logit,
     stop distance)
 
+With `history_lag_s` set (`--history`), the head also sees how the scene moved: its input is
+[f8, f8 - f8_prev], where f8_prev are the features of the image `history_lag_s` earlier (the
+data's `prev_image`, written by `collect` / `dagger --history-lag STEPS`; at run time the planner
+keeps the features of its earlier calls). Without an earlier image (an episode's first call)
+f8_prev = f8, as in the data, whose first frames' earlier image is the episode's first.
+
 The stop distance is the front bumper's arc length (m) from the ego's centre along its route
 (the corridor planner's `stop_line_m`). The head is trained with the ContourDiff weights frozen
 (`python -m perception.yield_head`), so a checkpoint with a head samples exactly the corridors it
@@ -56,30 +62,49 @@ class YieldHeadConfig:
     use_speed: bool = True  # False: the ego's speed is not an input (the image and the command only)
     stop_scale_m: float = 10.0
     threshold: float = 0.5  # probability above which the ego yields (the planner's default)
+    # s: the head also gets the features of the image this long before (None: one image only)
+    history_lag_s: float | None = None
 
     def to_dict(self) -> dict:
         return asdict(self)
 
 
 class YieldHead(nn.Module):
-    """Stride-8 features (B, C8, h, w), command ids (B,), ego speed (B,) m/s -> (yield logits (B,),
-    stop distances (B,) m, >= 0)."""
+    """Stride-8 features (B, C8, h, w), command ids (B,), ego speed (B,) m/s[, the features of the
+    image history_lag_s earlier (B, C8, h, w) or None] -> (yield logits (B,), stop distances (B,) m,
+    >= 0)."""
 
     def __init__(self, in_channels: int, config: YieldHeadConfig = YieldHeadConfig()):
         super().__init__()
         self.config = config
         c = config.channels
-        self.conv = nn.Sequential(nn.Conv2d(in_channels, c, 1), nn.ReLU(inplace=True),
+        lag = config.history_lag_s
+        if lag is not None and not (math.isfinite(lag) and lag > 0):
+            raise ValueError(f"history_lag_s must be a time > 0 s or None, got {lag!r}")
+        n_in = in_channels * (1 if lag is None else 2)
+        self.conv = nn.Sequential(nn.Conv2d(n_in, c, 1), nn.ReLU(inplace=True),
                                   nn.Conv2d(c, c, 3, stride=2, padding=1), nn.ReLU(inplace=True))
         h, w = config.feature_hw
         n = c * ((h + 1) // 2) * ((w + 1) // 2)
         self.mlp = nn.Sequential(nn.Linear(n + len(COMMANDS) + 1, config.hidden), nn.ReLU(inplace=True),
                                  nn.Dropout(config.dropout), nn.Linear(config.hidden, 2))
 
-    def forward(self, f8: torch.Tensor, command: torch.Tensor, speed: torch.Tensor):
+    @property
+    def history_lag_s(self) -> float | None:
+        return self.config.history_lag_s
+
+    def forward(self, f8: torch.Tensor, command: torch.Tensor, speed: torch.Tensor,
+                f8_prev: torch.Tensor | None = None):
         if tuple(f8.shape[-2:]) != tuple(self.config.feature_hw):
             raise ValueError(f"yield head: features are {tuple(f8.shape[-2:])}, the head was built for "
                              f"{tuple(self.config.feature_hw)}")
+        if self.config.history_lag_s is not None:
+            prev = f8 if f8_prev is None else f8_prev
+            if prev.shape != f8.shape:
+                raise ValueError(f"yield head: earlier features are {tuple(prev.shape)}, the image's {tuple(f8.shape)}")
+            f8 = torch.cat([f8, f8 - prev.to(f8.dtype)], 1)
+        elif f8_prev is not None:
+            raise ValueError("this yield head sees one image (history_lag_s None); got earlier features")
         z = self.conv(f8).flatten(1)
         onehot = F.one_hot(command.long().clamp(0, len(COMMANDS) - 1), len(COMMANDS)).to(z.dtype)
         v = (speed.to(z.dtype) / self.config.speed_scale_mps)[:, None]
@@ -131,6 +156,9 @@ class YieldTrainConfig:
     encode_batch: int = 64
     seed: int = 0
     threads: int = 2
+    # the head also sees the image history_lag_steps before each frame (the data's prev_image; its
+    # lag, in seconds, from the data: every folder must have the same)
+    history: bool = False
     head: YieldHeadConfig = field(default_factory=YieldHeadConfig)
 
     def to_dict(self) -> dict:
@@ -139,7 +167,8 @@ class YieldTrainConfig:
 
 def _episodes(data_dirs, cfg: YieldTrainConfig):
     """Yield (split, images (T, H, W, 3) uint8, commands (T,), speeds (T,) m/s, yield stops (T,) m
-    (NaN: go)) per episode with yield labels, junction commands in intersection scenes only."""
+    (NaN: go), earlier images (T, H, W, 3) uint8 or None, their lag s or None) per episode with yield
+    labels, junction commands in intersection scenes only (earlier images with cfg.history)."""
     from perception.data import EPISODE_GLOB, validation_episodes
 
     for d in data_dirs:
@@ -158,21 +187,37 @@ def _episodes(data_dirs, cfg: YieldTrainConfig):
                 keep = np.isin(cmd, [command_id(c) for c in JUNCTION_COMMANDS])
                 if not keep.any():
                     continue
+                prev, lag = None, None
+                if cfg.history:
+                    steps = int(meta.get("history_lag_steps", 0))
+                    if "prev_image" not in z.files or steps <= 0:
+                        raise ValueError(f"{f}: no earlier images (prev_image) for a yield head with history; "
+                                         f"collect the data with --history-lag STEPS")
+                    prev, lag = z["prev_image"][keep], round(steps * float(meta["dt"]), 6)
                 yield (("val" if e in val else "train"), z["image"][keep], cmd[keep], z["ego_speed"][keep],
-                       z["yield_stop_m"][keep])
+                       z["yield_stop_m"][keep], prev, lag)
 
 
 @torch.inference_mode()
 def precompute(policy, data_dirs, cfg: YieldTrainConfig, progress: bool = True) -> dict:
     """Frozen stride-8 features (float16) and labels of every frame, split by episode.
-    -> {"train"/"val": {"f8": (F, C, h, w), "command": (F,), "speed": (F,), "stop": (F,) (NaN: go)}}."""
+    -> {"train"/"val": {"f8": (F, C, h, w), "command": (F,), "speed": (F,), "stop": (F,) (NaN: go)
+    [, "f8_prev": (F, C, h, w): the earlier images' (cfg.history)]}, "history_lag_s": s or None}."""
     net = policy._net
-    out = {p: {"f8": [], "command": [], "speed": [], "stop": []} for p in ("train", "val")}
+    keys = ("f8", "command", "speed", "stop") + (("f8_prev",) if cfg.history else ())
+    out = {p: {k: [] for k in keys} for p in ("train", "val")}
+    lags = set()
     bar = tqdm(desc="features", unit="fr", disable=not progress, file=sys.stderr, mininterval=2)
-    for part, img, cmd, speed, stop in _episodes(data_dirs, cfg):
+    for part, img, cmd, speed, stop, prev, lag in _episodes(data_dirs, cfg):
+        lags.add(lag)
+        if len(lags) > 1:
+            raise ValueError(f"the data's earlier images have different lags: {sorted(lags)} s")
         for i in range(0, len(img), cfg.encode_batch):
             x = torch.from_numpy(np.ascontiguousarray(img[i:i + cfg.encode_batch]))
             out[part]["f8"].append(net.encode(x).f8.half())
+            if prev is not None:
+                xp = torch.from_numpy(np.ascontiguousarray(prev[i:i + cfg.encode_batch]))
+                out[part]["f8_prev"].append(net.encode(xp).f8.half())
             bar.update(len(x))
         out[part]["command"].append(torch.from_numpy(cmd.astype(np.int64)))
         out[part]["speed"].append(torch.from_numpy(speed.astype(np.float32)))
@@ -184,6 +229,7 @@ def precompute(policy, data_dirs, cfg: YieldTrainConfig, progress: bool = True) 
             raise ValueError(f"no {p} frames with yield labels (junction episodes written with yield_stop_m; need at "
                              f"least {cfg.val_every_nth_episode} episodes per folder for a validation split)")
         res[p] = {k: torch.cat(v) for k, v in d.items()}
+    res["history_lag_s"] = lags.pop() if lags else None
     return res
 
 
@@ -204,7 +250,8 @@ def loss_fn(logit, stop_pred, target_stop, pos_weight: float, stop_weight: float
 def validate(head: YieldHead, val: dict, threshold: float, batch: int = 256) -> dict:
     probs, stops = [], []
     for i in range(0, len(val["f8"]), batch):
-        lg, st = head(val["f8"][i:i + batch].float(), val["command"][i:i + batch], val["speed"][i:i + batch])
+        prev = val["f8_prev"][i:i + batch].float() if "f8_prev" in val else None
+        lg, st = head(val["f8"][i:i + batch].float(), val["command"][i:i + batch], val["speed"][i:i + batch], prev)
         probs.append(torch.sigmoid(lg).numpy())
         stops.append(st.numpy())
     p, s = np.concatenate(probs), np.concatenate(stops)
@@ -243,6 +290,8 @@ def train_yield_head(checkpoint: str | None, data_dirs, out: str, cfg: YieldTrai
         if old["run"] != run_cfg:
             raise ValueError(f"{run} holds a run with another configuration; use another --out")
     data = precompute(policy, dirs, cfg, progress)
+    if cfg.history:
+        hcfg = YieldHeadConfig(**{**hcfg.to_dict(), "history_lag_s": data["history_lag_s"]})
     torch.manual_seed(cfg.seed)
     head = YieldHead(policy.model.encoder.out_channels[0], hcfg)
     if tuple(data["train"]["f8"].shape[-2:]) != hcfg.feature_hw:
@@ -281,7 +330,8 @@ def train_yield_head(checkpoint: str | None, data_dirs, out: str, cfg: YieldTrai
     head.train()
     while step < cfg.iters:
         idx = torch.randint(0, n, (cfg.batch,), generator=g)
-        lg, sp = head(tr["f8"][idx].float(), tr["command"][idx], tr["speed"][idx])
+        prev = tr["f8_prev"][idx].float() if cfg.history else None
+        lg, sp = head(tr["f8"][idx].float(), tr["command"][idx], tr["speed"][idx], prev)
         loss = loss_fn(lg, sp, tr["stop"][idx], pos_weight, cfg.stop_weight, hcfg.stop_scale_m)
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -320,10 +370,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=YieldTrainConfig.seed)
     ap.add_argument("--threads", type=int, default=YieldTrainConfig.threads)
     ap.add_argument("--no-speed", action="store_true", help="the head does not see the ego's speed")
+    ap.add_argument("--history", action="store_true",
+                    help="the head also sees the earlier image of each frame (data from collect / dagger --history-lag)")
     ap.add_argument("--no-progress", action="store_true")
     a = ap.parse_args(argv)
     cfg = YieldTrainConfig(iters=a.iters, batch=a.batch, lr=a.lr, seed=a.seed, threads=a.threads,
-                           head=YieldHeadConfig(use_speed=not a.no_speed))
+                           history=a.history, head=YieldHeadConfig(use_speed=not a.no_speed))
     res = train_yield_head(a.checkpoint, a.data, a.out, cfg, progress=not a.no_progress)
     print(json.dumps(res["val"]))
     return 0

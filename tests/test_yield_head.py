@@ -125,7 +125,7 @@ def test_a_checkpoint_with_a_yield_head_samples_the_same_corridors(head_run, yie
     z = np.load(yield_data / "ep_000002.npz")
     img = z["image"][:4]
     c0 = plain.predict(img, "turn_left", k=3, seed=5)
-    c1, prob, (py, stop) = withh.predict(img, "turn_left", k=3, seed=5, return_obstacles=True, yield_speed=3.0)
+    c1, prob, (py, stop, f8) = withh.predict(img, "turn_left", k=3, seed=5, return_obstacles=True, yield_speed=3.0)
     np.testing.assert_array_equal(c0, c1)
     assert prob.shape == (4, 96, 384)
     p2, s2 = withh.predict_yield(img, "turn_left", 3.0)

@@ -1,0 +1,156 @@
+"""A yield head that compares the image with an earlier one: the driving logs store the earlier
+images, the head learns a decision that only the motion shows (a one-image head cannot), the policy
+and the planner feed it the features of the right earlier call."""
+import json
+
+import numpy as np
+import pytest
+import torch
+from conftest import shipped_checkpoint_without
+
+from closed_loop.collect import CollectConfig, collect
+from closed_loop.dagger import DaggerConfig, dagger
+from corridor_planner.yield_stop import YieldHistory
+from perception.commands import command_id
+from perception.data import write_episode
+from perception.policy import ContourDiffPolicy
+from perception.yield_head import YieldHead, YieldHeadConfig, YieldTrainConfig, train_yield_head
+
+
+def test_logs_store_the_image_lag_steps_before_each_frame(tmp_path):
+    cc = CollectConfig(seed=201, commands=("turn_left",), history_lag_steps=3)
+    collect(tmp_path / "c", 1, cc, workers=1, progress=False)
+    with np.load(tmp_path / "c" / "ep_000000.npz") as z:
+        step, prev_step, img, prev = z["step"], z["prev_step"], z["image"], z["prev_image"]
+        meta = json.loads(str(z["meta"]))
+    assert meta["history_lag_steps"] == 3 and prev.shape == img.shape and prev.dtype == np.uint8
+    np.testing.assert_array_equal(prev_step, np.maximum(step - 3, 0))
+    logged = {int(s): j for j, s in enumerate(step)}
+    both = [j for j, s in enumerate(prev_step) if int(s) in logged]
+    assert len(both) >= 10  # turn_left logs every 3rd step: most earlier images are logged frames too
+    for j in both:
+        np.testing.assert_array_equal(prev[j], img[logged[int(prev_step[j])]])
+    moving = [j for j in both if prev_step[j] < step[j]]
+    assert np.mean([np.abs(prev[j].astype(int) - img[j]).mean() for j in moving]) > 1.0  # the scene moves
+    # the DAgger loop (the expert driving) stores the same earlier images
+    m = dagger(tmp_path / "d", 1, DaggerConfig(collect=cc, beta=1.0, max_steps=10), workers=1, progress=False)
+    assert m["episodes"] == 1
+    with np.load(tmp_path / "d" / "ep_000000.npz") as b:
+        n = len(b["step"])
+        np.testing.assert_array_equal(b["prev_step"], prev_step[:n])
+        np.testing.assert_array_equal(b["prev_image"], prev[:n])
+    with pytest.raises(ValueError, match="history_lag_steps"):
+        CollectConfig(history_lag_steps=-1)
+
+
+def test_history_keeps_the_call_closest_to_the_lag():
+    h = YieldHistory()
+    assert h.earlier(0.0, 0.3) is None
+    for i in range(8):
+        t = round(0.1 * i, 10)
+        got = h.earlier(t, 0.3)
+        # the call 0.3 s before, or the first call while the episode is younger
+        assert got == (None if i == 0 else max(i - 3, 0)), (i, got)
+        h.push(t, i, 0.3)
+    assert len(h._items) <= 4  # only what the lag needs is kept
+    with pytest.raises(ValueError, match="time went back"):
+        h.push(0.2, 99, 0.3)
+    h.reset()
+    assert h.earlier(1.0, 0.3) is None
+
+
+def _motion_episode(path, rng, T: int):
+    """A bright block at the same kind of place in every image; it came from the left (moved right
+    since the earlier image: "wait, 8 m") or from the right ("go"). One image cannot tell them apart."""
+    wait = rng.random(T) < 0.5
+    img = rng.integers(40, 90, size=(T, 96, 384, 3)).astype(np.uint8)
+    prev = img.copy()
+    x0 = rng.integers(100, 260, T)
+    for j in range(T):
+        img[j, 40:64, x0[j]:x0[j] + 24] = 250
+        xp = x0[j] - 32 if wait[j] else x0[j] + 32
+        prev[j, 40:64, xp:xp + 24] = 250
+    arrays = {"image": img, "prev_image": prev, "command": np.full(T, command_id("turn_left"), np.int64),
+              "ego_speed": np.zeros(T), "yield_stop_m": np.where(wait, 8.0, np.nan)}
+    write_episode(path, arrays, {"scenario_class": "intersection", "history_lag_steps": 3, "dt": 0.1})
+
+
+@pytest.fixture(scope="module")
+def motion_runs(tmp_path_factory):
+    d = tmp_path_factory.mktemp("motion_ds")
+    rng = np.random.default_rng(11)
+    for e in range(6):
+        _motion_episode(d / f"ep_{e:06d}.npz", rng, 28)
+    ck = shipped_checkpoint_without(tmp_path_factory.mktemp("plain_h") / "ck", "yield_head")
+    cfg = YieldTrainConfig(iters=200, batch=32, lr=3e-3, val_interval=100, ckpt_interval=100, val_every_nth_episode=3)
+    out = {}
+    for name, hist in (("one", False), ("two", True)):
+        torch.manual_seed(0)
+        run = tmp_path_factory.mktemp(f"yh_{name}") / "run"
+        res = train_yield_head(str(ck), [str(d)], str(run), YieldTrainConfig(**{**cfg.__dict__, "history": hist}),
+                               progress=False)
+        out[name] = (run, res)
+    return d, ck, out
+
+
+def test_only_a_head_with_the_earlier_image_learns_the_motion(motion_runs):
+    _, _, runs = motion_runs
+    one, two = runs["one"][1], runs["two"][1]
+    assert two["config"]["history_lag_s"] == pytest.approx(0.3) and one["config"]["history_lag_s"] is None
+    assert two["val"]["val_balanced_accuracy"] >= 0.9, two["val"]
+    assert one["val"]["val_balanced_accuracy"] <= 0.75, one["val"]
+
+
+def test_the_policy_feeds_the_earlier_features(motion_runs):
+    d, _, runs = motion_runs
+    pol = ContourDiffPolicy.from_checkpoint(runs["two"][0] / "checkpoint")
+    assert pol.yield_history_lag_s == pytest.approx(0.3)
+    z = np.load(d / "ep_000002.npz")
+    img, prev = z["image"][:6], z["prev_image"][:6]
+    p_img, s_img = pol.predict_yield(img, "turn_left", 0.0, history=prev)
+    assert ((p_img > 0.5) == np.isfinite(z["yield_stop_m"][:6])).all()
+    *_, (_, _, f8_prev) = pol.predict(prev, "turn_left", k=1, seed=0, yield_speed=0.0)
+    *_, (p_f, s_f, _) = pol.predict(img, "turn_left", k=1, seed=0, yield_speed=0.0, yield_history=f8_prev)
+    np.testing.assert_allclose(p_f, p_img, atol=1e-5)
+    np.testing.assert_allclose(s_f, s_img, atol=1e-4)
+    # no earlier image: the head compares the image with itself
+    p0, _ = pol.predict_yield(img, "turn_left", 0.0)
+    p1, _ = pol.predict_yield(img, "turn_left", 0.0, history=img)
+    np.testing.assert_allclose(p0, p1, atol=1e-6)
+    with pytest.raises(ValueError, match="history images"):
+        pol.predict_yield(img, "turn_left", 0.0, history=prev[:2])
+    head = YieldHead(8, YieldHeadConfig(feature_hw=(12, 48)))
+    with pytest.raises(ValueError, match="one image"):
+        head(torch.randn(1, 8, 12, 48), torch.tensor([0]), torch.tensor([0.0]), torch.randn(1, 8, 12, 48))
+
+
+def test_the_planner_gives_the_head_the_call_lag_before(motion_runs):
+    from corridor_planner import CorridorPlanner
+
+    d, _, runs = motion_runs
+    pol = ContourDiffPolicy.from_checkpoint(runs["two"][0] / "checkpoint")
+    z = np.load(d / "ep_000003.npz")
+    imgs = z["image"][:6]
+    cp = CorridorPlanner(policy=pol)
+    for i in range(6):
+        p = cp.plan(imgs[i], "turn_left", speed=0.0, elapsed_s=0.1, context="intersection")
+        want, _ = pol.predict_yield(imgs[i], "turn_left", 0.0, history=imgs[max(i - 3, 0)])
+        assert p.info["yield"]["prob"] == pytest.approx(float(want[0]), abs=1e-5), i
+    cp.reset()  # a new episode starts without history
+    p = cp.plan(imgs[5], "turn_left", speed=0.0, elapsed_s=0.1, context="intersection")
+    want, _ = pol.predict_yield(imgs[5], "turn_left", 0.0)
+    assert p.info["yield"]["prob"] == pytest.approx(float(want[0]), abs=1e-5)
+
+
+def test_training_with_history_needs_earlier_images(tmp_path, motion_runs):
+    _, ck, _ = motion_runs
+    rng = np.random.default_rng(0)
+    for e in range(3):
+        T = 6
+        write_episode(tmp_path / "ds" / f"ep_{e:06d}.npz",
+                      {"image": rng.integers(0, 255, (T, 96, 384, 3)).astype(np.uint8),
+                       "command": np.full(T, command_id("turn_left"), np.int64), "ego_speed": np.zeros(T),
+                       "yield_stop_m": np.full(T, np.nan)}, {"scenario_class": "intersection"})
+    with pytest.raises(ValueError, match="--history-lag"):
+        train_yield_head(str(ck), [str(tmp_path / "ds")], str(tmp_path / "run"),
+                         YieldTrainConfig(iters=2, val_every_nth_episode=3, history=True), progress=False)
