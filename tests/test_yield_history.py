@@ -154,3 +154,29 @@ def test_training_with_history_needs_earlier_images(tmp_path, motion_runs):
     with pytest.raises(ValueError, match="--history-lag"):
         train_yield_head(str(ck), [str(tmp_path / "ds")], str(tmp_path / "run"),
                          YieldTrainConfig(iters=2, val_every_nth_episode=3, history=True), progress=False)
+
+
+def test_the_closed_loop_planner_gives_the_head_the_step_lag_before(motion_runs):
+    from closed_loop.front_camera import FrontCamera, FrontCameraConfig
+    from closed_loop.planners import ContourDiffPlanner
+    from closed_loop.scenarios import SCENARIOS, make_env
+
+    _, _, runs = motion_runs
+    ck = runs["two"][0] / "checkpoint"
+    sc = SCENARIOS["intersection"]
+    env = make_env(sc, "turn_left", 3)
+    u = env.unwrapped
+    cam = FrontCamera(FrontCameraConfig())
+    cam.reset(u.road, 3)
+    pl = ContourDiffPlanner(checkpoint=ck)
+    pl.reset(env, "turn_left", 3, sc)
+    imgs = []
+    for i in range(6):
+        fr = cam.render(u.road, u.vehicle)
+        imgs.append(fr.image)
+        v = float(u.vehicle.speed)
+        a, info = pl.act(env, fr)
+        want, _ = pl.policy.predict_yield(fr.image, "turn_left", v, history=imgs[max(i - 3, 0)])
+        assert pl.cp._last_plan.info["yield"]["prob"] == pytest.approx(float(want[0]), abs=1e-5), i
+        env.step(a)
+    env.close()
