@@ -28,7 +28,9 @@ Yield stop line (`corridor_planner.yield_stop`): when the checkpoint has a yield
 image features, the ego's speed and the command: above its threshold the chosen corridor ends at
 the head's stop line, unless the car can no longer stop there (committed; `PlannerConfig.
 yield_stop`). `Plan.info["yield"]` says what it decided ({prob, stop_m, decision}), `Plan.info[
-"external_stop_m"]` the stop line applied (also a caller's `stop_line_m`).
+"external_stop_m"]` the stop line applied (also a caller's `stop_line_m`). A head that also
+compares the image with an earlier one (`history_lag_s`) gets the features of the call that long
+before (`yield_history`, a YieldHistory on the calls' `elapsed_s`; cleared by reset()).
 
 Two options, off by default (measured worse in closed loop; see the README): `PlannerConfig.
 ground_memory` (corridor_planner.ground_memory: the blind-zone fill leaves out ground an earlier
