@@ -159,6 +159,11 @@ class YieldTrainConfig:
     # the head also sees the image history_lag_steps before each frame (the data's prev_image; its
     # lag, in seconds, from the data: every folder must have the same)
     history: bool = False
+    # weigh the two decisions alike within the standing frames (speed < standing_mps) and within
+    # the moving ones, each group as a whole by its share of frames (False: alike over all frames).
+    # A car waiting at the line is mostly told to wait (71 % of session 19's DAgger standing frames)
+    standing_balance: bool = False
+    standing_mps: float = 0.5
     head: YieldHeadConfig = field(default_factory=YieldHeadConfig)
 
     def to_dict(self) -> dict:
@@ -233,12 +238,30 @@ def precompute(policy, data_dirs, cfg: YieldTrainConfig, progress: bool = True) 
     return res
 
 
-def loss_fn(logit, stop_pred, target_stop, pos_weight: float, stop_weight: float, stop_scale: float):
-    """BCE (positives: a finite target stop, weighted by pos_weight) + stop_weight * L1 of the stop
-    distance on the positives (in units of stop_scale metres)."""
+def decision_weights(wait: torch.Tensor, group: torch.Tensor) -> torch.Tensor:
+    """Per-frame BCE weights (F,) that weigh "wait" and "go" alike within each group (group ids
+    (F,)), every group keeping its share of the total weight; mean 1. A group with one decision
+    only keeps weight 1 per frame."""
+    w = torch.ones(len(wait), dtype=torch.float32)
+    for g in torch.unique(group):
+        m = group == g
+        p = float(wait[m].float().mean())
+        if 0.0 < p < 1.0:
+            w[m & wait] = 0.5 / p
+            w[m & ~wait] = 0.5 / (1.0 - p)
+    return w / w.mean()
+
+
+def loss_fn(logit, stop_pred, target_stop, pos_weight: float, stop_weight: float, stop_scale: float,
+            weight: torch.Tensor | None = None):
+    """BCE (positives: a finite target stop, weighted by pos_weight; or per-frame weights `weight`
+    instead) + stop_weight * L1 of the stop distance on the positives (in units of stop_scale metres)."""
     y = torch.isfinite(target_stop)
-    bce = F.binary_cross_entropy_with_logits(logit, y.to(logit.dtype),
-                                             pos_weight=torch.tensor(pos_weight, dtype=logit.dtype))
+    if weight is not None:
+        bce = F.binary_cross_entropy_with_logits(logit, y.to(logit.dtype), weight=weight.to(logit.dtype))
+    else:
+        bce = F.binary_cross_entropy_with_logits(logit, y.to(logit.dtype),
+                                                 pos_weight=torch.tensor(pos_weight, dtype=logit.dtype))
     if y.any():
         l1 = (stop_pred[y] - target_stop[y]).abs().mean() / stop_scale
     else:
@@ -313,6 +336,9 @@ def train_yield_head(checkpoint: str | None, data_dirs, out: str, cfg: YieldTrai
     n = len(tr["f8"])
     pos = float(torch.isfinite(tr["stop"]).float().mean())
     pos_weight = (1.0 - pos) / max(pos, 1e-6)  # the two decisions weigh alike
+    frame_w = None
+    if cfg.standing_balance:  # ... within the standing frames and within the moving ones
+        frame_w = decision_weights(torch.isfinite(tr["stop"]), (tr["speed"] < cfg.standing_mps).long())
 
     def save_state():
         ot, ometa = optimizer_to_tensors(opt)
@@ -332,7 +358,8 @@ def train_yield_head(checkpoint: str | None, data_dirs, out: str, cfg: YieldTrai
         idx = torch.randint(0, n, (cfg.batch,), generator=g)
         prev = tr["f8_prev"][idx].float() if cfg.history else None
         lg, sp = head(tr["f8"][idx].float(), tr["command"][idx], tr["speed"][idx], prev)
-        loss = loss_fn(lg, sp, tr["stop"][idx], pos_weight, cfg.stop_weight, hcfg.stop_scale_m)
+        loss = loss_fn(lg, sp, tr["stop"][idx], pos_weight, cfg.stop_weight, hcfg.stop_scale_m,
+                       None if frame_w is None else frame_w[idx])
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -372,10 +399,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-speed", action="store_true", help="the head does not see the ego's speed")
     ap.add_argument("--history", action="store_true",
                     help="the head also sees the earlier image of each frame (data from collect / dagger --history-lag)")
+    ap.add_argument("--standing-balance", action="store_true",
+                    help="weigh wait and go alike within the standing frames and within the moving ones")
     ap.add_argument("--no-progress", action="store_true")
     a = ap.parse_args(argv)
     cfg = YieldTrainConfig(iters=a.iters, batch=a.batch, lr=a.lr, seed=a.seed, threads=a.threads,
-                           history=a.history, head=YieldHeadConfig(use_speed=not a.no_speed))
+                           history=a.history, standing_balance=a.standing_balance,
+                           head=YieldHeadConfig(use_speed=not a.no_speed))
     res = train_yield_head(a.checkpoint, a.data, a.out, cfg, progress=not a.no_progress)
     print(json.dumps(res["val"]))
     return 0

@@ -220,3 +220,19 @@ def test_yield_sources_on_the_command_line():
         contourdiff_options("contourdiff", None, None, False, "psychic")
     with pytest.raises(ValueError, match="yield_source"):
         ContourDiffPlanner(yield_source="psychic")
+
+
+def test_decision_weights_balance_each_group():
+    from perception.yield_head import decision_weights
+
+    # standing frames: 3 wait, 1 go; moving: 1 wait, 3 go; plus a group with one decision only
+    wait = torch.tensor([1, 1, 1, 0, 1, 0, 0, 0, 1, 1], dtype=torch.bool)
+    group = torch.tensor([0, 0, 0, 0, 1, 1, 1, 1, 2, 2])
+    w = decision_weights(wait, group)
+    assert float(w.mean()) == pytest.approx(1.0)
+    for g in (0, 1):
+        m = group == g
+        assert float(w[m & wait].sum()) == pytest.approx(float(w[m & ~wait].sum()))
+        assert float(w[m].sum()) == pytest.approx(float(w[group == 0].sum()))  # groups keep their share
+    assert float(w[8]) == pytest.approx(float(w[9]))
+    assert float(w[0]) == pytest.approx(float(w[3]) / 3)  # the rarer decision of a group weighs more
