@@ -491,6 +491,21 @@ def parse_commands(values: list[str] | None) -> tuple[str, ...]:
     return tuple(out)
 
 
+def add_label_arguments(ap: argparse.ArgumentParser) -> None:
+    """The logging options that collect and dagger share: --conflict-window, --yield-label-crossing-speed,
+    --history-lag (CollectConfig's label.conflict_window_s, yield_label_crossing_speed_mps,
+    history_lag_steps)."""
+    ap.add_argument("--conflict-window", type=float, default=LabelConfig.conflict_window_s, metavar="S",
+                    help="also cut each label where another vehicle will be within S s after the ego "
+                         "(perception.labels; 0: the paper's label, default %(default)s)")
+    ap.add_argument("--yield-label-crossing-speed", type=float, default=None, metavar="V",
+                    help="the yield labels' gap check assumes the ego crosses a junction at <= V m/s "
+                         "(default: the scenario's cruise speed, the expert's crossing)")
+    ap.add_argument("--history-lag", type=int, default=0, metavar="STEPS",
+                    help="also store each logged frame's image from STEPS policy steps earlier (prev_image: "
+                         "what a yield head that sees motion trains on; default 0: none)")
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m closed_loop.collect", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -504,15 +519,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--lane-change-delay", type=float, nargs=2, metavar=("LO", "HI"),
                     default=CollectConfig.lane_change_delay_s,
                     help="lane-change episodes keep their lane for U(LO, HI) s first (default %(default)s)")
-    ap.add_argument("--conflict-window", type=float, default=LabelConfig.conflict_window_s, metavar="S",
-                    help="also cut each label where another vehicle will be within S s after the ego "
-                         "(perception.labels; 0: the paper's label, default %(default)s)")
-    ap.add_argument("--yield-label-crossing-speed", type=float, default=None, metavar="V",
-                    help="the yield labels' gap check assumes the ego crosses a junction at <= V m/s "
-                         "(default: the scenario's cruise speed, the expert's crossing)")
-    ap.add_argument("--history-lag", type=int, default=0, metavar="STEPS",
-                    help="also store each logged frame's image from STEPS policy steps earlier (prev_image: "
-                         "what a yield head that sees motion trains on; default 0: none)")
+    add_label_arguments(ap)
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
     if args.conflict_window < 0:

@@ -45,9 +45,9 @@ import numpy as np
 from perception.data import MANIFEST, atomic_write_json
 from perception.labels import LabelConfig
 
-from closed_loop.collect import (CollectConfig, FrameDecisions, ImageHistory, build_manifest, check_run_args,
-                                 episode_job, lane_change_delay, others_steps, parse_commands, prepare_output,
-                                 run_episodes, write_labelled_episode)
+from closed_loop.collect import (CollectConfig, FrameDecisions, ImageHistory, add_label_arguments, build_manifest,
+                                 check_run_args, episode_job, lane_change_delay, others_steps, parse_commands,
+                                 prepare_output, run_episodes, write_labelled_episode)
 from closed_loop.frames import others_relative, others_world, vehicle_world_pose
 from closed_loop.front_camera import FrontCamera
 
@@ -270,17 +270,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-brake-alternative", action="store_true",
                     help="label a branch in which the expert crashes as it is (held still before the crash), "
                          "without trying full braking first (how data/dagger1 was made)")
-    ap.add_argument("--conflict-window", type=float, default=LabelConfig.conflict_window_s, metavar="S",
-                    help="also cut each label where another vehicle will be within S s after the ego "
-                         "(perception.labels; 0: the paper's label, default %(default)s)")
+    add_label_arguments(ap)
     ap.add_argument("--stationary-stride", type=int, default=CollectConfig.stationary_stride,
                     help="log every n-th step while the ego stands (a waiting car's frames are near copies)")
-    ap.add_argument("--yield-label-crossing-speed", type=float, default=None, metavar="V",
-                    help="the yield labels' gap check assumes the ego crosses a junction at <= V m/s "
-                         "(default: the scenario's cruise speed, the expert's crossing)")
-    ap.add_argument("--history-lag", type=int, default=0, metavar="STEPS",
-                    help="also store each logged frame's image from STEPS policy steps earlier (prev_image: "
-                         "what a yield head that sees motion trains on; default 0: none)")
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
     if args.conflict_window < 0:

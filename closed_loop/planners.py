@@ -392,7 +392,7 @@ class ContourDiffPlanner(_MPCPlanner):
         r = self.policy.predict(image, command, k=self.k, sampler=self.sampler, steps=self.steps,
                                 templates=self.templates, seed=seed, return_obstacles=want,
                                 yield_speed=speed if want_y else None,
-                                **({} if prev is None else {"yield_history": prev}))
+                                yield_history=prev)
         r = r if isinstance(r, tuple) else (r,)
         self.last_contours = r[0][0]
         if not (want or want_y):

@@ -380,7 +380,7 @@ class CorridorPlanner:
             if cfg.k - n_tpl > 0:
                 r = pol.predict(image, command, k=cfg.k - n_tpl, sampler=cfg.sampler, steps=cfg.steps,
                                 seed=seed, return_obstacles=want_obs, yield_speed=speed if want_yield else None,
-                                **({} if prev is None else {"yield_history": prev}))
+                                yield_history=prev)
                 r = r if isinstance(r, tuple) else (r,)
                 if want_obs:
                     self.last_obstacle_mask = r[1][0] > self.obstacle_threshold(pol)
@@ -402,7 +402,7 @@ class CorridorPlanner:
                     self.last_yield = (float(p[0]), float(st[0]))
                 elif need_y:  # ... and a head with history needs this image's features kept
                     r_y = pol.predict(image, command, k=1, steps=1, seed=seed, yield_speed=speed,
-                                      **({} if prev is None else {"yield_history": prev}))
+                                      yield_history=prev)
                     self.last_yield = (float(r_y[-1][0][0]), float(r_y[-1][1][0]))
                     self.yield_history.push(now, r_y[-1][2], lag)
                 out.append(r[0][0])

@@ -89,10 +89,6 @@ class YieldHead(nn.Module):
         self.mlp = nn.Sequential(nn.Linear(n + len(COMMANDS) + 1, config.hidden), nn.ReLU(inplace=True),
                                  nn.Dropout(config.dropout), nn.Linear(config.hidden, 2))
 
-    @property
-    def history_lag_s(self) -> float | None:
-        return self.config.history_lag_s
-
     def forward(self, f8: torch.Tensor, command: torch.Tensor, speed: torch.Tensor,
                 f8_prev: torch.Tensor | None = None):
         if tuple(f8.shape[-2:]) != tuple(self.config.feature_hw):
