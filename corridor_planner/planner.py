@@ -41,10 +41,13 @@ chosen corridor stops before the predicted path of moving ones; `Plan.info["cros
 
 A planner object keeps what must last across frames: the loaded model, the mode selector's
 hysteresis and kept corridor, the MPC's warm start, the last applied control and the progress of a
-lane change (`PlannerConfig.lane_change_done_m`: a change_lane_* command is one lane change, then
-the planner keeps the new lane; `Plan.info["command_planned"]` says which command was planned for). Nothing here raises on a bad corridor
-or a failed solve: the Plan's status says what happened (a braking trajectory when needed). Bad
-*inputs* (image shape/dtype, NaN speed, unknown command) raise ValueError.
+lane change or a turn (`PlannerConfig.lane_change_done_m`: a change_lane_* command is one lane
+change, then the planner keeps the new lane; `PlannerConfig.turn_done_deg`: a turn_* command is one
+turn, then the planner goes straight on; `Plan.info["command_planned"]` says which command was
+planned (and sampled) for, `["lane_change_lateral_m"]` / `["turn_yaw_deg"]` how far it has got).
+Nothing here raises on a bad corridor or a failed solve: the Plan's status says what happened (a
+braking trajectory when needed). Bad *inputs* (image shape/dtype, NaN speed, unknown command)
+raise ValueError.
 """
 from __future__ import annotations
 
@@ -113,6 +116,14 @@ class PlannerConfig:
     # samples) for follow_lane until the command changes. None: a lane-change command holds for
     # ever, and a persistent one goes on across lane after lane
     lane_change_done_m: float | None = 3.5
+    # a turn_left / turn_right command is carried out once the ego has yawed this far (degrees)
+    # towards the command's side since the call the command began with (odometry, as above); from
+    # then on the planner plans (and samples) for go_straight until the command changes, so that a
+    # finished turn is not followed by a second one off the road (the selector prefers corridors
+    # whose primary manoeuvre is the command, and the turn tokens' samples on the exit road bend on
+    # into the grass: the training episodes end 20 m into it). The junction's turns are 90 degrees
+    # (80, 85, 87 and off measured on seeds 9000-9019: README, Corridor planner). None: off
+    turn_done_deg: float | None = 80.0
     min_target_speed_mps: float = 3.0  # target_speed=None holds max(speed, this)
     max_speed_mps: float = 60.0  # larger |speed| is rejected as a bad input
     # the model (plan(image, ...)): K samples, of them template_samples unconditioned from the
@@ -316,7 +327,7 @@ class CorridorPlanner:
         self.mpc = MPC(config.mpc, config.backend)
         self._last_plan: Plan | None = None
         self._u_prev = np.zeros(2)
-        self._lane_change: tuple[str, np.ndarray, bool] | None = None  # (command, pose since its start, done)
+        self._progress: tuple[str, np.ndarray, bool] | None = None  # (command, pose since its start, done)
         self.ground_memory = GroundMemory(config.ground_memory)
         self.tracker = ObstacleTracker(config.obstacle_tracks)
         self.yield_gate = YieldGate(config.yield_stop)
@@ -440,7 +451,7 @@ class CorridorPlanner:
         self.mpc.reset()
         self._last_plan = None
         self._u_prev = np.zeros(2)
-        self._lane_change = None
+        self._progress = None
         self.ground_memory.reset()
         self.tracker.reset()
         self.yield_gate.reset()
@@ -498,9 +509,10 @@ class CorridorPlanner:
             load_ms = _ms(tl)
         image = self.validate_image(image)
         self.validate_speed(speed)
-        # the command to sample and plan for (a lane change already carried out keeps the lane)
+        # the command to sample and plan for (a lane change already carried out keeps the lane;
+        # a turn carried out goes straight on)
         elapsed = self._elapsed(elapsed_s)
-        self._lane_change, planned = self._lane_change_step(cmd, self._motion(elapsed, ego_motion))
+        self._progress, planned = self._command_step(cmd, self._motion(elapsed, ego_motion))
         self._clock_s = 0.0 if self._clock_s is None else self._clock_s + elapsed
         t1 = time.perf_counter()
         obstacle_mask = None
@@ -641,25 +653,34 @@ class CorridorPlanner:
             raise ValueError(f"elapsed_s must be finite and >= 0, got {elapsed_s!r}")
         return elapsed
 
-    def _lane_change_step(self, cmd: str, motion) -> tuple[tuple[str, np.ndarray, bool] | None, str]:
-        """(the lane-change state after this call, the command to plan for). Pure: the caller keeps
-        the state, once per planning call. The pose (x, y, yaw) is the ego's in the ego frame of the lane change's first
-        call, moved by each call's motion (dx, dy, dyaw: the pose in the previous call's frame)."""
-        lim = self.cfg.lane_change_done_m
-        if lim is None or not cmd.startswith("change_lane"):
+    def _command_step(self, cmd: str, motion) -> tuple[tuple[str, np.ndarray, bool] | None, str]:
+        """(the command-progress state after this call, the command to sample and plan for). Pure:
+        the caller keeps the state, once per planning call. The pose
+        (x, y, yaw) is the ego's in the ego frame of the command's first call, moved by each call's
+        motion (dx, dy, dyaw: the pose in the previous call's frame). A change_lane_* command is done once the ego is
+        `lane_change_done_m` across towards its side (then: follow_lane); a turn_* command once
+        the ego has yawed `turn_done_deg` towards its side (then: go_straight)."""
+        if cmd.startswith("change_lane"):
+            lim, turn = self.cfg.lane_change_done_m, False
+        elif cmd in ("turn_left", "turn_right"):
+            lim, turn = self.cfg.turn_done_deg, True
+        else:
             return None, cmd
-        st = self._lane_change
+        if lim is None:
+            return None, cmd
+        st = self._progress
         if st is None or st[0] != cmd:
-            st = (cmd, np.zeros(3), False)  # a lane change begins with this call
+            st = (cmd, np.zeros(3), False)  # the command begins with this call
         elif motion is not None and not st[2]:
             x, y, h = st[1]
             dx, dy, dh = motion
             c, sn = math.cos(h), math.sin(h)
             st = (cmd, np.array([x + c * dx - sn * dy, y + sn * dx + c * dy, h + dh]), False)
-        side = 1.0 if cmd == "change_lane_left" else -1.0
-        done = st[2] or side * float(st[1][1]) >= lim
+        side = 1.0 if cmd.endswith("_left") else -1.0
+        progress = math.degrees(float(st[1][2])) if turn else float(st[1][1])
+        done = st[2] or side * progress >= lim
         st = (cmd, st[1], done)
-        return st, ("follow_lane" if done else cmd)
+        return st, (("go_straight" if turn else "follow_lane") if done else cmd)
 
     def _motion(self, elapsed: float, ego_motion):
         if ego_motion is not None:
@@ -690,7 +711,7 @@ class CorridorPlanner:
         motion = self._motion(elapsed, ego_motion)
         given = cmd
         if planned is None:
-            self._lane_change, planned = self._lane_change_step(given, motion)
+            self._progress, planned = self._command_step(given, motion)
         cmd = planned
         v_plan = max(0.0, v)
         target = max(v_plan, cfg.min_target_speed_mps) if vt is None else max(0.0, vt)
@@ -798,6 +819,7 @@ class CorridorPlanner:
             img = np.full((N_POINTS, 2), np.nan, np.float32)
         timings["output"] = _ms(t1)
         timings["total"] = _ms(t0)
+        st = self._progress
         plan = Plan(res.states, res.controls, res.times, ground, img, cands, status, timings, given,
                     selected=sel.index, selection=sel.mode, mpc_status=res.status, footprint_depth_m=depth,
                     info={"solver_status": res.solver_status, "iterations": res.iterations,
@@ -808,8 +830,10 @@ class CorridorPlanner:
                           "crossing_stop_m": crossing, "external_stop_m": stop_line_m,
                           "moving_obstacles": None if moving is None else len(moving),
                           "target_speed": target, "backend": res.backend, "command_planned": cmd,
-                          "lane_change_lateral_m": None if self._lane_change is None else
-                          float(self._lane_change[1][1]), **res.info})
+                          "lane_change_lateral_m": None if st is None or not st[0].startswith("change_lane") else
+                          float(st[1][1]),
+                          "turn_yaw_deg": None if st is None or not st[0].startswith("turn_") else
+                          math.degrees(float(st[1][2])), **res.info})
         self._last_plan = plan
         self._u_prev = res.controls[0].copy()
         return plan

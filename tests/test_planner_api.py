@@ -172,6 +172,50 @@ def test_braking_fallbacks_are_held_only_in_the_hold_brake_contexts(rig, contour
     assert seen == [False, None, None]
 
 
+def test_a_turn_command_is_one_turn(rig, contours):
+    """turn_* is carried out once the ego has yawed turn_done_deg towards its side (odometry);
+    then the planner samples and plans for go_straight until the command changes, so that a
+    finished left turn is not followed by a second one (seed 9952 drove off the road that way)."""
+    asked = []
+    pl = CorridorPlanner(rig, corridor_source=lambda image, command: (asked.append(command), contours)[1])
+    assert pl.cfg.turn_done_deg == 80.0
+    step = (1.0, 0.0, math.radians(15.0))  # 1 m ahead and 15 degrees left per call
+    planned, yaw = [], []
+    for _ in range(8):
+        p = pl.plan(_image(rig), "turn_left", speed=5.0, ego_motion=step, context="intersection")
+        planned.append(p.info["command_planned"])
+        yaw.append(p.info["turn_yaw_deg"])
+        assert p.command == "turn_left" and p.info["lane_change_lateral_m"] is None
+    # counted until the turn is done (90 degrees at the seventh call), then held
+    assert yaw == pytest.approx([0.0, 15.0, 30.0, 45.0, 60.0, 75.0, 90.0, 90.0])
+    assert planned == ["turn_left"] * 6 + ["go_straight"] * 2
+    assert asked == planned  # the model is asked for go_straight too
+    # a right turn does not count yaw to the left; it counts its own side
+    pl2 = CorridorPlanner(rig, corridor_source=lambda image, command: contours)
+    for _ in range(8):
+        p = pl2.plan(_image(rig), "turn_right", speed=5.0, ego_motion=step)
+    assert p.info["command_planned"] == "turn_right" and p.info["turn_yaw_deg"] == pytest.approx(105.0)
+    right = (1.0, 0.0, math.radians(-41.0))
+    pl2.plan(_image(rig), "go_straight", speed=5.0, ego_motion=right)  # a new command starts afresh
+    assert pl2.plan(_image(rig), "turn_right", speed=5.0, ego_motion=right).info["turn_yaw_deg"] == 0.0
+    p = pl2.plan(_image(rig), "turn_right", speed=5.0, ego_motion=right)
+    assert p.info["command_planned"] == "turn_right"  # -41 degrees
+    p = pl2.plan(_image(rig), "turn_right", speed=5.0, ego_motion=right)
+    assert p.info["command_planned"] == "go_straight" and p.info["turn_yaw_deg"] == pytest.approx(-82.0)
+    # reset() starts afresh; off: the command holds
+    pl2.reset()
+    assert pl2.plan(_image(rig), "turn_right", speed=5.0).info["command_planned"] == "turn_right"
+    from dataclasses import replace
+
+    from corridor_planner import PlannerConfig
+
+    pl3 = CorridorPlanner(rig, replace(PlannerConfig(), turn_done_deg=None),
+                          corridor_source=lambda image, command: contours)
+    for _ in range(8):
+        p = pl3.plan(_image(rig), "turn_left", speed=5.0, ego_motion=step)
+    assert p.info["command_planned"] == "turn_left" and p.info["turn_yaw_deg"] is None
+
+
 def test_a_lane_change_command_is_one_lane_change(rig, contours):
     """change_lane_* is carried out once the ego has moved lane_change_done_m towards its side
     (odometry); then the planner samples and selects for follow_lane until the command changes."""
