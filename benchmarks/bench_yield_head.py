@@ -4,8 +4,10 @@
 
 Every junction-command frame of an intersection scene with a `yield_stop_m` label (written by
 `closed_loop.collect` / `closed_loop.dagger`: the oracle gap check's stop line, NaN: go) is scored:
-accuracy, precision, recall and balanced accuracy of "wait" (probability > threshold), the mean
-absolute error of the stop distance on the frames that should wait, and the same per command.
+accuracy, precision, recall and balanced accuracy of "wait" (probability > threshold), the ROC
+AUC of the probability, the mean absolute error of the stop distance on the frames that should
+wait, and the same per command and per ego-speed bin (`per_speed_mps`: standing frames, v < 0.5
+m/s, are where one image cannot show whether the cross traffic moves).
 """
 from __future__ import annotations
 
@@ -21,7 +23,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from perception.commands import COMMANDS  # noqa: E402
 from perception.policy import DEFAULT_CHECKPOINT, ContourDiffPolicy  # noqa: E402
-from perception.yield_head import YieldTrainConfig, _episodes, decision_scores  # noqa: E402
+from perception.yield_head import YieldTrainConfig, _episodes, decision_scores, roc_auc  # noqa: E402
+
+
+# ego speed bins (m/s): standing (the yield gate's standstill), creeping, slowing, driving
+SPEED_BINS = ((-1.0, 0.5), (0.5, 3.0), (3.0, 6.0), (6.0, 60.0))
 
 
 def bench(data_dirs, checkpoint=None, threshold: float | None = None, batch: int = 64) -> dict:
@@ -33,7 +39,7 @@ def bench(data_dirs, checkpoint=None, threshold: float | None = None, batch: int
     # (a head with an earlier image gets the data's prev_image, whose lag must be the head's)
     lag = pol.yield_history_lag_s
     cfg = YieldTrainConfig(val_every_nth_episode=10 ** 9, history=lag is not None)
-    probs, stops, targets, cmds = [], [], [], []
+    probs, stops, targets, cmds, speeds = [], [], [], [], []
     for _, img, cmd, speed, stop, prev, data_lag in _episodes(data_dirs, cfg):
         if lag is not None and abs(data_lag - lag) > 1e-6:
             raise ValueError(f"the data's earlier images are {data_lag} s before, the head's {lag} s")
@@ -44,20 +50,23 @@ def bench(data_dirs, checkpoint=None, threshold: float | None = None, batch: int
             stops.append(s)
         targets.append(stop)
         cmds.append(cmd)
+        speeds.append(speed)
     if not probs:
         raise ValueError("no junction frames with yield labels in the data")
-    p, s, t, c = (np.concatenate(x) for x in (probs, stops, targets, cmds))
+    p, s, t, c, v = (np.concatenate(x) for x in (probs, stops, targets, cmds, speeds))
     y = np.isfinite(t)
 
     def scores(m):
         out = decision_scores(p[m], y[m], thr)
         out["frames"] = int(m.sum())
+        out["auc"] = roc_auc(p[m], y[m])
         out["stop_mae_m"] = float(np.mean(np.abs(s[m & y] - t[m & y]))) if (m & y).any() else float("nan")
         return out
 
     res = {"checkpoint": str(checkpoint or DEFAULT_CHECKPOINT), "data": [str(d) for d in data_dirs], "threshold": thr,
            "all": scores(np.ones(len(p), bool)),
            "per_command": {COMMANDS[k]: scores(c == k) for k in sorted(set(c.tolist()))},
+           "per_speed_mps": {f"{lo:g}-{hi:g}": scores((v >= lo) & (v < hi)) for lo, hi in SPEED_BINS},
            "head": pol.meta.get("yield_head", {}).get("config")}
     return res
 

@@ -137,6 +137,20 @@ def decision_scores(prob: np.ndarray, target: np.ndarray, threshold: float = 0.5
             "recall": rec, "balanced_accuracy": 0.5 * (rec + spec), "positives": float(t.mean()) if len(t) else nan}
 
 
+def roc_auc(prob: np.ndarray, target: np.ndarray) -> float:
+    """prob (F,) scores, target (F,) bool -> the area under the ROC curve: the chance that a random
+    positive frame scores above a random negative one (ties count half); NaN without both."""
+    from scipy.stats import rankdata
+
+    p = np.asarray(prob, np.float64)
+    t = np.asarray(target, bool)
+    n_pos, n_neg = int(t.sum()), int((~t).sum())
+    if not n_pos or not n_neg:
+        return float("nan")
+    ranks = rankdata(p, method="average")  # the Mann-Whitney U statistic over n_pos * n_neg
+    return float((ranks[t].sum() - n_pos * (n_pos + 1) / 2.0) / (n_pos * n_neg))
+
+
 # ---------------------------------------------------------------------------------------------- training
 @dataclass(frozen=True)
 class YieldTrainConfig:

@@ -13,7 +13,7 @@ from perception.checkpoint import load_checkpoint
 from perception.commands import command_id
 from perception.data import write_episode
 from perception.policy import DEFAULT_CHECKPOINT, ContourDiffPolicy
-from perception.yield_head import (YieldHead, YieldHeadConfig, YieldTrainConfig, decision_scores,
+from perception.yield_head import (YieldHead, YieldHeadConfig, YieldTrainConfig, decision_scores, roc_auc,
                                    train_yield_head)
 
 
@@ -25,6 +25,16 @@ def test_decision_scores_on_known_counts():
     assert s["recall"] == pytest.approx(2 / 3) and s["balanced_accuracy"] == pytest.approx(2 / 3)
     assert s["positives"] == pytest.approx(0.5)
     assert np.isnan(decision_scores(np.zeros(3), np.zeros(3, bool))["recall"])
+
+
+def test_roc_auc_on_known_rankings():
+    tgt = np.array([True, True, True, False, False, False])
+    assert roc_auc(np.array([0.9, 0.8, 0.7, 0.3, 0.2, 0.1]), tgt) == 1.0
+    assert roc_auc(np.array([0.1, 0.2, 0.3, 0.7, 0.8, 0.9]), tgt) == 0.0
+    # 9 positive-negative pairs: 0.9 and 0.8 beat all three negatives, 0.2 beats 0.1 only: 7 / 9
+    assert roc_auc(np.array([0.9, 0.8, 0.2, 0.7, 0.1, 0.3]), tgt) == pytest.approx(7 / 9)
+    assert roc_auc(np.full(6, 0.5), tgt) == pytest.approx(0.5)  # ties count half
+    assert np.isnan(roc_auc(np.ones(3), np.ones(3, bool)))
 
 
 def test_the_head_checks_its_feature_size():
@@ -185,6 +195,9 @@ def test_bench_yield_head_scores_every_junction_frame(head_run, yield_data, plai
     assert res["all"]["frames"] == 6 * 24 and set(res["per_command"]) == {"turn_left"}
     assert res["all"]["balanced_accuracy"] >= 0.95 and res["all"]["stop_mae_m"] < 1.5
     assert res["threshold"] == 0.5
+    assert res["all"]["auc"] >= 0.95
+    # every frame falls in one speed bin
+    assert sum(r["frames"] for r in res["per_speed_mps"].values()) == res["all"]["frames"]
     json.dumps(res)
     with pytest.raises(ValueError, match="no yield head"):
         mod.bench([str(yield_data)], str(plain_checkpoint))
