@@ -121,8 +121,10 @@ class PlannerConfig:
     # then on the planner plans (and samples) for go_straight until the command changes, so that a
     # finished turn is not followed by a second one off the road (the selector prefers corridors
     # whose primary manoeuvre is the command, and the turn tokens' samples on the exit road bend on
-    # into the grass: the training episodes end 20 m into it). The junction's turns are 90 degrees
-    # (80, 85, 87 and off measured on seeds 9000-9019: README, Corridor planner). None: off
+    # into the grass: the training episodes end 20 m into it). The rest of the bend still
+    # qualifies for go_straight (a heading change under manoeuvre.turn_deg); a second turn does
+    # not. The junction's turns are 90 degrees (80, 85, 87 and off measured on seeds 9000-9019:
+    # README, Closed loop). None: off
     turn_done_deg: float | None = 80.0
     min_target_speed_mps: float = 3.0  # target_speed=None holds max(speed, this)
     max_speed_mps: float = 60.0  # larger |speed| is rejected as a bad input
@@ -713,6 +715,13 @@ class CorridorPlanner:
         if planned is None:
             self._progress, planned = self._command_step(given, motion)
         cmd = planned
+        # a turn carried out is planned for go_straight at the junction it was made at: without a
+        # context its corridors are classified among the junction's commands (the rest of the bend
+        # is not a lane change there)
+        family = context
+        turn_done = given in ("turn_left", "turn_right") and planned != given
+        if family is None and turn_done:
+            family = "intersection"
         v_plan = max(0.0, v)
         target = max(v_plan, cfg.min_target_speed_mps) if vt is None else max(0.0, vt)
         # corridors and manoeuvres
@@ -740,7 +749,7 @@ class CorridorPlanner:
             if cor is None:
                 continue
             try:
-                m = classify_manoeuvre(cor.centre[(cor.s >= 0) & (cor.s <= max(cor.usable_length, 1e-6))], context,
+                m = classify_manoeuvre(cor.centre[(cor.s >= 0) & (cor.s <= max(cor.usable_length, 1e-6))], family,
                                        cfg.manoeuvre)
             except ValueError:
                 raise  # a bad context is the caller's error
@@ -748,6 +757,12 @@ class CorridorPlanner:
                 view.ok, view.reason = False, f"error:{type(e).__name__}"
                 cand.ok, cand.reason = False, view.reason
                 continue
+            if turn_done and given in m.compatible and cmd not in m.compatible:
+                # the rest of the bend the ego is finishing: it qualifies for the straight road
+                # ahead unless it turns through a turn's worth again (a second turn)
+                side = 1.0 if given == "turn_left" else -1.0
+                if side * m.heading_change_deg < cfg.manoeuvre.turn_deg:
+                    m = replace(m, compatible=m.compatible + (cmd,))
             view.manoeuvre = m
             cand.manoeuvre, cand.compatible = m.command, m.compatible
             cand.features = {**cand.features, "heading_change_deg": m.heading_change_deg, "lateral_offset_m": m.lateral_offset_m,
