@@ -32,6 +32,11 @@ from perception.data import EPISODE_GLOB  # noqa: E402
 from perception.yield_head import JUNCTION_COMMANDS, roc_auc  # noqa: E402
 
 
+def _blur(images: np.ndarray) -> np.ndarray:
+    """(n, H, W, 3) uint8 -> the same 3 x 3 box-blurred, float32."""
+    return np.stack([cv2.blur(x.astype(np.float32), (3, 3)) for x in images])
+
+
 def standing_frames(data_dirs, threshold: float = 25.0, standstill_mps: float = 0.5):
     """-> (pooled motion (F, 12 * 48) share of moving pixels per cell, wait labels (F,) bool,
     command ids (F,), episode ids (F,))."""
@@ -48,11 +53,7 @@ def standing_frames(data_dirs, threshold: float = 25.0, standstill_mps: float = 
                 m = (z["ego_speed"] < standstill_mps) & np.isin(z["command"], junction) & (z["step"] != z["prev_step"])
                 if not m.any():
                     continue
-
-                def blur(a):
-                    return np.stack([cv2.blur(x.astype(np.float32), (3, 3)) for x in a])
-
-                moving = np.abs(blur(z["image"][m]) - blur(z["prev_image"][m])).max(-1) > threshold
+                moving = np.abs(_blur(z["image"][m]) - _blur(z["prev_image"][m])).max(-1) > threshold
                 n, h, w = moving.shape
                 X.append(moving.reshape(n, h // 8, 8, w // 8, 8).mean((2, 4)).reshape(n, -1))
                 Y.append(np.isfinite(z["yield_stop_m"][m]))

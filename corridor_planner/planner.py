@@ -79,6 +79,10 @@ from perception.contour import N_POINTS
 CorridorSource = Callable[[np.ndarray, str], np.ndarray]
 
 
+# the commands that are one turn at a junction (PlannerConfig.turn_done_deg)
+TURN_COMMANDS = ("turn_left", "turn_right")
+
+
 @dataclass(frozen=True)
 class PlannerConfig:
     """All settings of the planner; every part has working defaults."""
@@ -657,14 +661,14 @@ class CorridorPlanner:
 
     def _command_step(self, cmd: str, motion) -> tuple[tuple[str, np.ndarray, bool] | None, str]:
         """(the command-progress state after this call, the command to sample and plan for). Pure:
-        the caller keeps the state, once per planning call. The pose
-        (x, y, yaw) is the ego's in the ego frame of the command's first call, moved by each call's
-        motion (dx, dy, dyaw: the pose in the previous call's frame). A change_lane_* command is done once the ego is
-        `lane_change_done_m` across towards its side (then: follow_lane); a turn_* command once
-        the ego has yawed `turn_done_deg` towards its side (then: go_straight)."""
+        the caller keeps the state, once per planning call. The pose (x, y, yaw) is the ego's in the
+        ego frame of the command's first call, moved by each call's motion (dx, dy, dyaw: the pose
+        in the previous call's frame). A change_lane_* command is done once the ego is
+        `lane_change_done_m` across towards its side (then: follow_lane); a turn_* command once the
+        ego has yawed `turn_done_deg` towards its side (then: go_straight)."""
         if cmd.startswith("change_lane"):
             lim, turn = self.cfg.lane_change_done_m, False
-        elif cmd in ("turn_left", "turn_right"):
+        elif cmd in TURN_COMMANDS:
             lim, turn = self.cfg.turn_done_deg, True
         else:
             return None, cmd
@@ -719,7 +723,7 @@ class CorridorPlanner:
         # context its corridors are classified among the junction's commands (the rest of the bend
         # is not a lane change there)
         family = context
-        turn_done = given in ("turn_left", "turn_right") and planned != given
+        turn_done = given in TURN_COMMANDS and planned != given
         if family is None and turn_done:
             family = "intersection"
         v_plan = max(0.0, v)
@@ -847,7 +851,7 @@ class CorridorPlanner:
                           "target_speed": target, "backend": res.backend, "command_planned": cmd,
                           "lane_change_lateral_m": None if st is None or not st[0].startswith("change_lane") else
                           float(st[1][1]),
-                          "turn_yaw_deg": None if st is None or not st[0].startswith("turn_") else
+                          "turn_yaw_deg": None if st is None or st[0] not in TURN_COMMANDS else
                           math.degrees(float(st[1][2])), **res.info})
         self._last_plan = plan
         self._u_prev = res.controls[0].copy()
