@@ -153,6 +153,14 @@ class MPCConfig:
     # following solve failed its footprint check too and braked again: a car stopping 25 m before a
     # free stop line, frame after frame, each solve spending the whole budget
     rewarm_after_brake: bool = True
+    # the warm start stands (its speed stays under rewarm_standing_mps over the horizon) while the
+    # centre-line guess at this corridor's stop line drives off (goes faster than twice that): the
+    # shift is linearised around the centre-line guess instead, for the same reason as after a
+    # brake. A standing warm start on a corridor that opened again (a finished turn, a yield line
+    # lifted) left the real-time QPs unconverged at their budget for ~30 calls, their iterates
+    # alternating between standing and going: the car crept at 0-0.4 m/s (turn_right 9000)
+    rewarm_when_standing: bool = False
+    rewarm_standing_mps: float = 0.3
     # OSQP
     eps_abs: float = 1e-3
     eps_rel: float = 1e-3
@@ -1484,10 +1492,12 @@ class MPC:
             n_it = cfg.sqp_iters_warm if self.backend == "osqp" else cfg.casadi_outer_warm
             if cfg.relinearize_on_rollout:
                 Xq, Uq = rollout_clamped(x0, Uq, cfg.dt, cfg.wheelbase_m)
-            after_brake = (rewarm and self._shifted is not None and guess[0] is self._shifted[0]
-                           and self._shifted[2])
-            if after_brake or cfg.rewarm_depth_m > 0:
-                Xq, Uq, guess_kind = self._choose_guess(cor, x0, vt, u_prev, stop, Xq, Uq, after_brake)
+            shifted = self._shifted is not None and guess[0] is self._shifted[0]
+            after_brake = rewarm and shifted and self._shifted[2]
+            standing = (cfg.rewarm_when_standing and shifted and not after_brake
+                        and float(np.max(Xq[:, 3])) < cfg.rewarm_standing_mps)
+            if after_brake or standing or cfg.rewarm_depth_m > 0:
+                Xq, Uq, guess_kind = self._choose_guess(cor, x0, vt, u_prev, stop, Xq, Uq, after_brake, standing)
         Xq[0] = x0
         if iterations is not None:
             n_it = max(1, int(iterations))
@@ -1609,12 +1619,21 @@ class MPC:
                                "corridor_slack": None if sc is None else np.asarray(sc).copy(),
                                "speed_slack": None if sv is None else np.asarray(sv).copy()})
 
-    def _choose_guess(self, cor, x0, vt, u_prev, stop, Xq, Uq, after_brake: bool = False):
+    def _choose_guess(self, cor, x0, vt, u_prev, stop, Xq, Uq, after_brake: bool = False,
+                      standing: bool = False):
         """The warm start (Xq, Uq: rolled out from x0), or the centre-line guess: after a braking
-        fallback (after_brake), and where the warm start's footprint leaves the corridor by more
-        than cfg.rewarm_depth_m and the centre line's leaves less -> (X, U, "warm" | "centre_line"
-        | "centre_line_after_brake")."""
+        fallback (after_brake), when the warm start stands and the centre-line guess drives off
+        (standing: the warm start stays under cfg.rewarm_standing_mps), and where the warm start's
+        footprint leaves the corridor by more than cfg.rewarm_depth_m and the centre line's leaves
+        less -> (X, U, "warm" | "centre_line" | "centre_line_after_brake" | "centre_line_standing")."""
         cfg = self.cfg
+        if standing:
+            Xc, Uc = initial_guess(x0, cor, cfg, vt, stop)
+            Uc = rate_feasible(Uc, u_prev, cfg)
+            if cfg.relinearize_on_rollout:
+                Xc, Uc = rollout_clamped(x0, Uc, cfg.dt, cfg.wheelbase_m)
+            if float(np.max(Xc[:, 3])) > 2.0 * cfg.rewarm_standing_mps:
+                return Xc, Uc, "centre_line_standing"
         if not after_brake:
             d_warm = corner_depth(Xq[1:], cor.polygon, cfg.length_m, cfg.width_m)
             if d_warm <= cfg.rewarm_depth_m:

@@ -430,11 +430,12 @@ class CorridorPlanner:
                 torch.set_num_threads(threads)
         return np.concatenate(out, 0)
 
-    def yield_threshold(self, policy=None) -> float:
-        """The probability above which the yield head's decision is "wait": the planner's
+    def yield_threshold(self, policy=None, command: str | None = None) -> float:
+        """The probability above which the yield head's decision is "wait" for `command` (the one
+        the model samples for): the planner's `yield_stop.command_thresholds` for it, else
         `yield_stop.threshold`, else the head's own (the default head's when the decision comes
         from a corridor source)."""
-        t = self.cfg.yield_stop.threshold
+        t = self.cfg.yield_stop.threshold_for(command)
         if t is not None:
             return float(t)
         head = getattr(policy, "yield_head", None)
@@ -536,7 +537,8 @@ class CorridorPlanner:
         self._frame += 1
         decision = None
         if yld is not None and self.cfg.yield_stop.enabled and context in self.cfg.yield_stop.contexts:
-            line, why = self.yield_gate.step(yld[0], yld[1], float(speed), self.yield_threshold(self.policy))
+            line, why = self.yield_gate.step(yld[0], yld[1], float(speed),
+                                             self.yield_threshold(self.policy, planned))
             decision = {"prob": float(yld[0]), "stop_m": float(yld[1]), "decision": why}
             if line is not None:
                 stop_line_m = line if stop_line_m is None else min(float(stop_line_m), line)

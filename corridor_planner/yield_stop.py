@@ -35,6 +35,9 @@ __all__ = ["YieldGate", "YieldHistory", "YieldStopConfig", "yield_stop_line"]
 class YieldStopConfig:
     enabled: bool = True  # plan() uses the model's yield head when the checkpoint has one
     threshold: float | None = None  # yield above this probability (None: the head's own)
+    # per-command thresholds, ((command, threshold), ...), before `threshold` (e.g. a lower one for
+    # a command whose waits the head ranks well but scores low)
+    command_thresholds: tuple = ()
     contexts: tuple[str, ...] = ("intersection",)  # planner contexts in which it applies
     commit_decel: float = 4.5  # m/s^2: a stop line that needs more than this is ignored (committed)
     overshoot_m: float = 1.0  # ... stopping this far past the line still counts as stopping before it
@@ -46,6 +49,31 @@ class YieldStopConfig:
     resume_frames: int = 2
     standstill_mps: float = 0.5
     vehicle_length_m: float = EGO_LENGTH
+
+    def __post_init__(self):
+        from perception.commands import COMMANDS
+
+        pairs = []
+        for item in self.command_thresholds:
+            if not isinstance(item, (tuple, list)) or len(item) != 2:
+                raise ValueError(f"yield_stop.command_thresholds: expected (command, threshold) pairs, got {item!r}")
+            cmd, t = item
+            if cmd not in COMMANDS:
+                raise ValueError(f"yield_stop.command_thresholds: unknown command {cmd!r}; commands: {', '.join(COMMANDS)}")
+            if isinstance(t, bool) or not isinstance(t, (int, float)) or not 0.0 <= float(t) <= 1.0:
+                raise ValueError(f"yield_stop.command_thresholds: the threshold of {cmd} must be a probability "
+                                 f"in [0, 1], got {t!r}")
+            pairs.append((str(cmd), float(t)))
+        if len({c for c, _ in pairs}) != len(pairs):
+            raise ValueError(f"yield_stop.command_thresholds: a command is named twice in {self.command_thresholds!r}")
+        object.__setattr__(self, "command_thresholds", tuple(pairs))
+
+    def threshold_for(self, command: str | None) -> float | None:
+        """The threshold set for `command` (command_thresholds, else `threshold`; None: the head's)."""
+        for cmd, t in self.command_thresholds:
+            if cmd == command:
+                return t
+        return self.threshold
 
     def to_dict(self) -> dict:
         return asdict(self)

@@ -91,6 +91,22 @@ def validation_episodes(n_files: int, every: int) -> set[int]:
     return {e for e in range(n_files) if e % every == every - 1} or ({n_files - 1} if n_files >= 2 else set())
 
 
+def validation_episodes_by_group(groups, every: int) -> set[int]:
+    """validation_episodes within each group: `groups` gives each episode's group (e.g. its
+    command; sorted file order), and episode e is held out when its rank among its group's episodes
+    is r with r % every == every - 1, or it is the last of a group of at least two that has no such
+    rank. Data collected round-robin over the commands (closed_loop.collect) puts every 12th
+    episode in the same command whenever the schedule's length divides 12 (three junction
+    commands: all go_straight), so the plain split validates on one command only."""
+    by: dict = {}
+    for e, g in enumerate(groups):
+        by.setdefault(g, []).append(e)
+    out: set[int] = set()
+    for members in by.values():
+        out |= {members[r] for r in validation_episodes(len(members), every)}
+    return out
+
+
 def manifest_hash(data_dir: str | os.PathLike) -> str:
     """SHA-256 of the dataset's manifest.json (checkpoints record it)."""
     return hashlib.sha256((Path(data_dir) / MANIFEST).read_bytes()).hexdigest()

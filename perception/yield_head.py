@@ -37,7 +37,7 @@ import json
 import math
 import sys
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -161,6 +161,10 @@ class YieldTrainConfig:
     stop_weight: float = 1.0  # weight of the stop distance's L1 loss (in units of stop_scale_m)
     # perception.train's split: episode e is validation when e % n == n - 1 (the last one when no e is)
     val_every_nth_episode: int = 12
+    # "per_command": every n-th episode of each command (perception.data.validation_episodes_by_group);
+    # "every_nth": every n-th episode of the folder, perception.train's split (until session 21: with
+    # collect's round-robin commands, all go_straight)
+    val_split: str = "per_command"
     val_interval: int = 500
     ckpt_interval: int = 500
     encode_batch: int = 64
@@ -174,23 +178,47 @@ class YieldTrainConfig:
     # A car waiting at the line is mostly told to wait (71 % of session 19's DAgger standing frames)
     standing_balance: bool = False
     standing_mps: float = 0.5
+    # ... and within each command (with standing_balance: within each command's standing and
+    # moving frames). Right turns are told to wait on 13 % of their frames, the other junction
+    # commands on 32-36 % (session 19's expert frames): with one balance over all frames the head
+    # scores right-turn waits low (recall 0.45 on them at its threshold)
+    command_balance: bool = False
+    # the junction commands whose frames train (and validate) the head
+    commands: tuple[str, ...] = JUNCTION_COMMANDS
+    # start from the source checkpoint's own yield head (fine-tune; its config is kept) instead of
+    # a fresh one
+    finetune: bool = False
     head: YieldHeadConfig = field(default_factory=YieldHeadConfig)
 
     def to_dict(self) -> dict:
         return asdict(self)
 
 
+def _episode_command(path) -> str:
+    """An episode file's commanded command (its meta's "command"; the first frame's when absent)."""
+    with np.load(path, allow_pickle=False) as z:
+        meta = json.loads(str(z["meta"]))
+        if "command" in meta:
+            return str(meta["command"])
+        return COMMANDS[int(z["command"][0])]
+
+
 def _episodes(data_dirs, cfg: YieldTrainConfig):
     """Yield (split, images (T, H, W, 3) uint8, commands (T,), speeds (T,) m/s, yield stops (T,) m
     (NaN: go), earlier images (T, H, W, 3) uint8 or None, their lag s or None) per episode with yield
     labels, junction commands in intersection scenes only (earlier images with cfg.history)."""
-    from perception.data import EPISODE_GLOB, validation_episodes
+    from perception.data import EPISODE_GLOB, validation_episodes, validation_episodes_by_group
 
+    if cfg.val_split not in ("per_command", "every_nth"):
+        raise ValueError(f"unknown val_split {cfg.val_split!r}; expected 'per_command' or 'every_nth'")
     for d in data_dirs:
         files = sorted(Path(d).glob(EPISODE_GLOB))
         if not files:
             raise FileNotFoundError(f"no episode files in {d}")
-        val = validation_episodes(len(files), cfg.val_every_nth_episode)
+        if cfg.val_split == "every_nth":
+            val = validation_episodes(len(files), cfg.val_every_nth_episode)
+        else:
+            val = validation_episodes_by_group([_episode_command(f) for f in files], cfg.val_every_nth_episode)
         for e, f in enumerate(files):
             with np.load(f, allow_pickle=False) as z:
                 if "yield_stop_m" not in z.files:
@@ -199,7 +227,7 @@ def _episodes(data_dirs, cfg: YieldTrainConfig):
                 if meta.get("scenario_class") != "intersection":
                     continue
                 cmd = z["command"]
-                keep = np.isin(cmd, [command_id(c) for c in JUNCTION_COMMANDS])
+                keep = np.isin(cmd, [command_id(c) for c in cfg.commands])
                 if not keep.any():
                     continue
                 prev, lag = None, None
@@ -313,7 +341,15 @@ def train_yield_head(checkpoint: str | None, data_dirs, out: str, cfg: YieldTrai
     src = Path(checkpoint) if checkpoint is not None else DEFAULT_CHECKPOINT
     dirs = [str(d) for d in ([data_dirs] if isinstance(data_dirs, (str, Path)) else data_dirs)]
     policy = ContourDiffPolicy.from_checkpoint(src)
+    bad = [c for c in cfg.commands if c not in JUNCTION_COMMANDS]
+    if bad or not cfg.commands:
+        raise ValueError(f"yield head commands must be junction commands ({', '.join(JUNCTION_COMMANDS)}), "
+                         f"got {list(cfg.commands)}")
     H, W = policy.image_hw
+    if cfg.finetune:
+        if policy.yield_head is None:
+            raise ValueError(f"--finetune: {src} has no yield head to start from")
+        cfg = replace(cfg, head=policy.yield_head.config, history=policy.yield_head.config.history_lag_s is not None)
     hcfg = YieldHeadConfig(**{**cfg.head.to_dict(), "feature_hw": (math.ceil(H / 8), math.ceil(W / 8))})
     cfg = YieldTrainConfig(**{**{k: getattr(cfg, k) for k in cfg.__dataclass_fields__}, "head": hcfg})
     run_cfg = json.loads(json.dumps({"checkpoint": str(src), "data": dirs, "train": cfg.to_dict()}))
@@ -327,6 +363,8 @@ def train_yield_head(checkpoint: str | None, data_dirs, out: str, cfg: YieldTrai
         hcfg = YieldHeadConfig(**{**hcfg.to_dict(), "history_lag_s": data["history_lag_s"]})
     torch.manual_seed(cfg.seed)
     head = YieldHead(policy.model.encoder.out_channels[0], hcfg)
+    if cfg.finetune:
+        head.load_state_dict(policy.yield_head.state_dict())
     if tuple(data["train"]["f8"].shape[-2:]) != hcfg.feature_hw:
         raise ValueError(f"features are {tuple(data['train']['f8'].shape[-2:])}, expected {hcfg.feature_hw}")
     opt = torch.optim.AdamW(head.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
@@ -347,8 +385,13 @@ def train_yield_head(checkpoint: str | None, data_dirs, out: str, cfg: YieldTrai
     pos = float(torch.isfinite(tr["stop"]).float().mean())
     pos_weight = (1.0 - pos) / max(pos, 1e-6)  # the two decisions weigh alike
     frame_w = None
-    if cfg.standing_balance:  # ... within the standing frames and within the moving ones
-        frame_w = decision_weights(torch.isfinite(tr["stop"]), (tr["speed"] < cfg.standing_mps).long())
+    if cfg.standing_balance or cfg.command_balance:  # ... within the standing / moving frames, commands
+        group = torch.zeros(n, dtype=torch.long)
+        if cfg.standing_balance:
+            group += (tr["speed"] < cfg.standing_mps).long()
+        if cfg.command_balance:
+            group += 2 * tr["command"].long()
+        frame_w = decision_weights(torch.isfinite(tr["stop"]), group)
 
     def save_state():
         ot, ometa = optimizer_to_tensors(opt)
@@ -411,10 +454,18 @@ def main(argv: list[str] | None = None) -> int:
                     help="the head also sees the earlier image of each frame (data from collect / dagger --history-lag)")
     ap.add_argument("--standing-balance", action="store_true",
                     help="weigh wait and go alike within the standing frames and within the moving ones")
+    ap.add_argument("--command-balance", action="store_true",
+                    help="weigh wait and go alike within each command (with --standing-balance: within "
+                         "each command's standing and moving frames)")
+    ap.add_argument("--commands", nargs="+", default=list(JUNCTION_COMMANDS), choices=list(JUNCTION_COMMANDS),
+                    help="train on these junction commands' frames only (default: all three)")
+    ap.add_argument("--finetune", action="store_true",
+                    help="start from the checkpoint's own yield head (its configuration) instead of a new one")
     ap.add_argument("--no-progress", action="store_true")
     a = ap.parse_args(argv)
     cfg = YieldTrainConfig(iters=a.iters, batch=a.batch, lr=a.lr, seed=a.seed, threads=a.threads,
                            history=a.history, standing_balance=a.standing_balance,
+                           command_balance=a.command_balance, commands=tuple(a.commands), finetune=a.finetune,
                            head=YieldHeadConfig(use_speed=not a.no_speed))
     res = train_yield_head(a.checkpoint, a.data, a.out, cfg, progress=not a.no_progress)
     print(json.dumps(res["val"]))

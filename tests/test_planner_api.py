@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import shapely
 
-from corridor_planner import CorridorPlanner, MPCConfig, Plan, plan
+from corridor_planner import CorridorPlanner, MPCConfig, Plan, PlannerConfig, plan
 from corridor_planner.mpc import footprint_corners, to_highway_env_action
 from corridor_planner.synthetic import corridor_polygon, future_poses, path_poses
 from perception.camera import default_rig
@@ -257,3 +257,25 @@ def test_a_lane_change_command_is_one_lane_change(rig, contours):
     for _ in range(8):
         p = pl3.plan(_image(rig), "change_lane_left", speed=8.0, ego_motion=step)
     assert p.info["command_planned"] == "change_lane_left" and p.info["lane_change_lateral_m"] is None
+
+
+def test_a_standing_warm_start_is_relinearised_on_the_centre_line_only_when_it_may_go():
+    """MPCConfig.rewarm_when_standing: a warm start that stands (the last plan stopped) on a corridor
+    that lets the car go is replaced by the centre-line guess; while the stop line still holds the
+    car (overrun: it brakes as hard as it may along the plan's path) it stands either way."""
+    box = np.array([[-3.0, -1.75], [40.0, -1.75], [40.0, 1.75], [-3.0, 1.75]])
+    kw = dict(speed=0.0, target_speed=8.0, ego_motion=(0.0, 0.0, 0.0), elapsed_s=0.1)
+    seen = {}
+    for on in (False, True):
+        cp = CorridorPlanner(config=PlannerConfig().with_overrides([f"mpc.rewarm_when_standing={str(on).lower()}"]))
+        p = cp.plan_from_polygons([box], "follow_lane", stop_line_m=0.3, **kw)
+        assert p.info["guess"] == "cold" and float(p.states[:, 3].max()) < 0.05  # it stands
+        held = cp.plan_from_polygons([box], "follow_lane", stop_line_m=0.3, **kw)
+        assert held.status == "overrun" and float(held.states[:, 3].max()) < 0.05
+        assert held.info["guess"] == ("centre_line_standing" if on else "warm")
+        go = cp.plan_from_polygons([box], "follow_lane", **kw)
+        seen[on] = go.info["guess"]
+        assert go.info["solver_status"] == "solved" and go.status == "ok"
+        assert float(go.states[:, 3].max()) > 7.0 and float(go.controls[0, 0]) > 2.0  # it drives off
+    assert seen == {False: "warm", True: "centre_line_standing"}
+    assert MPCConfig().rewarm_when_standing is False  # measured neutral on seeds 9000-9019 (README)

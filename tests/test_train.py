@@ -227,3 +227,23 @@ def test_token_tuning_changes_only_the_tuned_commands_tokens(tiny_dataset, tmp_p
         train(str(tiny_dataset), str(tmp_path / "bad2"), replace(cfg, init_from=None), progress=False)
     with pytest.raises(ValueError, match="no training frame"):
         train(str(tiny_dataset), str(tmp_path / "bad3"), replace(cfg, tune_commands=("turn_left",)), progress=False)
+
+
+def test_validation_split_per_group_covers_every_group():
+    from closed_loop.collect import CollectConfig, episode_job
+    from perception.data import validation_episodes, validation_episodes_by_group
+
+    # collect's round-robin schedule over the junction commands: every 12th episode is go_straight
+    cfg = CollectConfig(commands=("turn_left", "turn_right", "go_straight"))
+    cmds = [episode_job(i, cfg)[1] for i in range(240)]
+    assert {cmds[e] for e in validation_episodes(240, 12)} == {"go_straight"}
+    val = validation_episodes_by_group(cmds, 12)
+    assert len(val) == 18
+    assert {c: sum(cmds[e] == c for e in val) for c in set(cmds)} == {"turn_left": 6, "turn_right": 6, "go_straight": 6}
+    # each held-out episode is its group's (12k + 11)-th
+    for e in val:
+        rank = sum(cmds[i] == cmds[e] for i in range(e))
+        assert rank % 12 == 11
+    # small groups keep their last episode; a group of one trains
+    assert validation_episodes_by_group(["a", "a", "b", "a", "c"], 12) == {3}
+    assert validation_episodes_by_group(["a", "b", "a", "b"], 12) == {2, 3}

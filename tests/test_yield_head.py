@@ -121,6 +121,30 @@ def test_resume_after_kill_gives_the_same_head(head_run, yield_data, tmp_path, p
         train_yield_head(src, [str(yield_data)], str(out), YieldTrainConfig(iters=7), progress=False)
 
 
+def test_finetune_starts_from_the_checkpoints_head_and_commands_filter_frames(head_run, yield_data, tmp_path,
+                                                                             plain_checkpoint):
+    from dataclasses import replace
+
+    out, _ = head_run
+    src = ContourDiffPolicy.from_checkpoint(out / "checkpoint").yield_head
+    # a fine-tune at a negligible learning rate keeps the source head (and its configuration)
+    ft = replace(CFG, iters=2, lr=1e-12, val_interval=2, ckpt_interval=2, finetune=True, head=YieldHeadConfig(hidden=16))
+    res = train_yield_head(str(out / "checkpoint"), [str(yield_data)], str(tmp_path / "ft"), ft, progress=False)
+    assert res["config"]["hidden"] == src.config.hidden == 128 and res["train"]["finetune"]
+    new = ContourDiffPolicy.from_checkpoint(tmp_path / "ft" / "checkpoint").yield_head
+    for k, v in src.state_dict().items():
+        torch.testing.assert_close(new.state_dict()[k], v, rtol=0, atol=1e-6)
+    with pytest.raises(ValueError, match="no yield head to start from"):
+        train_yield_head(str(plain_checkpoint), [str(yield_data)], str(tmp_path / "ft2"), ft, progress=False)
+    # the data holds turn_left junction frames only
+    with pytest.raises(ValueError, match="no train frames"):
+        train_yield_head(str(plain_checkpoint), [str(yield_data)], str(tmp_path / "r"),
+                         replace(CFG, commands=("turn_right",)), progress=False)
+    with pytest.raises(ValueError, match="junction commands"):
+        train_yield_head(str(plain_checkpoint), [str(yield_data)], str(tmp_path / "f"),
+                         replace(CFG, commands=("follow_lane",)), progress=False)
+
+
 def test_a_checkpoint_with_a_yield_head_samples_the_same_corridors(head_run, yield_data, plain_checkpoint):
     out, _ = head_run
     plain = ContourDiffPolicy.from_checkpoint(plain_checkpoint)
@@ -220,6 +244,37 @@ def test_a_waiting_car_resumes_only_after_calm_calls_in_a_row():
     # overshoot: at 1.5 m/s with the line 0.1 m ahead it stops within 0.25 m: held with 1 m allowed
     assert yield_stop_line(0.9, 2.6, 1.5, YieldStopConfig(overshoot_m=0.0), 0.5)[1] == "committed"
     assert yield_stop_line(0.9, 2.6, 1.5, YieldStopConfig(overshoot_m=1.0), 0.5) == (2.6, "yield")
+
+
+def test_command_thresholds_apply_to_their_command_only(head_run, yield_data):
+    from corridor_planner import CorridorPlanner, PlannerConfig
+
+    cfg = YieldStopConfig(threshold=0.6, command_thresholds=[["turn_right", 0.15]])
+    assert cfg.command_thresholds == (("turn_right", 0.15),)
+    assert cfg.threshold_for("turn_right") == 0.15 and cfg.threshold_for("turn_left") == 0.6
+    assert YieldStopConfig().threshold_for("turn_right") is None  # the head's own
+    for bad, match in [([["reverse", 0.2]], "unknown command"), ([["turn_left", 1.5]], "probability"),
+                       ([["turn_left", 0.2], ["turn_left", 0.3]], "named twice"), ([0.2], "pairs")]:
+        with pytest.raises(ValueError, match=match):
+            YieldStopConfig(command_thresholds=bad)
+    # in the planner: a frame the head scores p, planned as turn_left with a threshold above p
+    # for turn_left only, goes; with the head's own it yields
+    out, _ = head_run
+    pol = ContourDiffPolicy.from_checkpoint(out / "checkpoint")
+    z = np.load(yield_data / "ep_000002.npz")
+    wait = int(np.flatnonzero(np.isfinite(z["yield_stop_m"]))[0])
+    p = CorridorPlanner(policy=pol).plan(z["image"][wait], "turn_left", speed=0.0, context="intersection")
+    prob = p.info["yield"]["prob"]
+    assert p.info["yield"]["decision"] == "yield" and 0.5 < prob < 1.0
+    over = PlannerConfig().with_overrides([f'yield_stop.command_thresholds=[["turn_left", {min(1.0, prob + 1e-3)}]]'])
+    cp = CorridorPlanner(policy=pol, config=over)
+    assert cp.yield_threshold(pol, "turn_left") > prob and cp.yield_threshold(pol, "go_straight") == 0.5
+    p = cp.plan(z["image"][wait], "turn_left", speed=0.0, context="intersection")
+    assert p.info["yield"]["decision"] == "go" and p.info["yield"]["prob"] == pytest.approx(prob)
+    over = PlannerConfig().with_overrides(['yield_stop.command_thresholds=[["turn_right", 0.99]]'])
+    p = CorridorPlanner(policy=pol, config=over).plan(z["image"][wait], "turn_left", speed=0.0,
+                                                       context="intersection")
+    assert p.info["yield"]["decision"] == "yield"
 
 
 def test_yield_sources_on_the_command_line():
