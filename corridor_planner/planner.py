@@ -131,6 +131,12 @@ class PlannerConfig:
     # README, Closed loop). None: off
     turn_done_deg: float | None = 80.0
     min_target_speed_mps: float = 3.0  # target_speed=None holds max(speed, this)
+    # ((command, m/s), ...): in the "intersection" context the target speed is capped at this
+    # while the command is carried out (a finished turn is planned for go_straight, uncapped).
+    # A slower approach keeps the car able to stop at the yield line for longer. Off: right
+    # turns capped at 4 or 5 m/s collided less but left the road more (README, Closed loop,
+    # session 21)
+    approach_speed_caps: tuple = ()
     max_speed_mps: float = 60.0  # larger |speed| is rejected as a bad input
     # the model (plan(image, ...)): K samples, of them template_samples unconditioned from the
     # command's noise template (the rest with the command token); seed + frame index per call
@@ -140,6 +146,21 @@ class PlannerConfig:
     steps: int | None = None
     seed: int = 0
     torch_threads: int | None = None  # torch intra-op threads while sampling (None: leave torch's)
+
+    def __post_init__(self):
+        pairs = []
+        for item in self.approach_speed_caps:
+            if not isinstance(item, (tuple, list)) or len(item) != 2:
+                raise ValueError(f"approach_speed_caps: expected (command, m/s) pairs, got {item!r}")
+            cmd, v = item
+            if cmd not in COMMANDS:
+                raise ValueError(f"approach_speed_caps: unknown command {cmd!r}; commands: {', '.join(COMMANDS)}")
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
+                raise ValueError(f"approach_speed_caps: the cap of {cmd} must be a speed > 0 m/s, got {v!r}")
+            pairs.append((str(cmd), float(v)))
+        if len({c for c, _ in pairs}) != len(pairs):
+            raise ValueError(f"approach_speed_caps: a command is named twice in {self.approach_speed_caps!r}")
+        object.__setattr__(self, "approach_speed_caps", tuple(pairs))
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -730,6 +751,10 @@ class CorridorPlanner:
             family = "intersection"
         v_plan = max(0.0, v)
         target = max(v_plan, cfg.min_target_speed_mps) if vt is None else max(0.0, vt)
+        if context == "intersection":
+            for c_cap, v_cap in cfg.approach_speed_caps:
+                if c_cap == cmd:
+                    target = min(target, float(v_cap))
         # corridors and manoeuvres
         t1 = time.perf_counter()
         cands: list[Candidate] = []

@@ -279,3 +279,19 @@ def test_a_standing_warm_start_is_relinearised_on_the_centre_line_only_when_it_m
         assert float(go.states[:, 3].max()) > 7.0 and float(go.controls[0, 0]) > 2.0  # it drives off
     assert seen == {False: "warm", True: "centre_line_standing"}
     assert MPCConfig().rewarm_when_standing is False  # measured neutral on seeds 9000-9019 (README)
+
+
+def test_approach_speed_caps_cap_the_target_at_a_junction_only():
+    box = np.array([[-3.0, -1.75], [40.0, -1.75], [40.0, 1.75], [-3.0, 1.75]])
+    cfg = PlannerConfig().with_overrides(['approach_speed_caps=[["go_straight", 4]]'])
+    assert cfg.approach_speed_caps == (("go_straight", 4.0),) and PlannerConfig().approach_speed_caps == ()
+    kw = dict(speed=6.0, target_speed=9.0, ego_motion=(0.0, 0.0, 0.0), elapsed_s=0.1)
+    p = CorridorPlanner(config=cfg).plan_from_polygons([box], "go_straight", context="intersection", **kw)
+    assert p.info["target_speed"] == 4.0 and float(p.states[-1, 3]) < 4.3  # it slows towards the cap
+    for command, context in (("go_straight", "multi_lane"), ("go_straight", None), ("turn_left", "intersection")):
+        p = CorridorPlanner(config=cfg).plan_from_polygons([box], command, context=context, **kw)
+        assert p.info["target_speed"] == 9.0
+    for bad, match in (('[["reverse", 4]]', "unknown command"), ('[["go_straight", 0]]', "speed > 0"),
+                       ('[["go_straight", 4], ["go_straight", 5]]', "named twice"), ('[4]', "pairs")):
+        with pytest.raises(ValueError, match=match):
+            PlannerConfig().with_overrides([f"approach_speed_caps={bad}"])
