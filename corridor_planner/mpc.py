@@ -35,7 +35,7 @@ from __future__ import annotations
 import functools
 import math
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 import scipy.sparse as sp
@@ -72,6 +72,15 @@ class MPCConfig:
     overrun_margin_m: float = 1.0  # when stopping in the corridor is impossible: stop line moved to
     # the shortest stop + this margin (status "overrun")
     lat_margin_m: float = 0.02  # body points stay this far inside the lateral bounds
+    # on a curve of |curvature| > inside_margin_kappa (1/m) the bound on the inside of the curve
+    # moves this far in (m), as far as the section has room beyond the car's width + 0.1 m: a
+    # corridor that cuts the corner (its inside edge over the kerb) is not followed to its edge.
+    # 0: off (the planner's default config turns it on at junctions: PlannerConfig.mpc,
+    # inside_margin_contexts). Right-hand curves only there: on both sides the left turns left the
+    # road in 7 of 20 (seeds 9000-9019; README, Closed loop, session 21)
+    inside_margin_m: float = 0.0
+    inside_margin_kappa: float = 0.05
+    inside_margin_sides: str = "both"  # the curves it applies to: "both", "right" (right-hand) or "left"
     bound_window_m: float = 1.25  # a body point's bounds: the tightest section within +- this
     hard_stages: int = 3  # first stages with hard corridor constraints
     hard_precheck_m: float = 0.05  # guess this far outside in those stages: solve them soft instead
@@ -510,6 +519,22 @@ def _body_points(lateral_points: tuple, front_points: tuple):
     return P, F, f_is_c, B
 
 
+def inside_margin(lo: np.ndarray, hi: np.ndarray, kappa: np.ndarray, cfg: MPCConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Section bounds (lo right, hi left of the centre line, m) with the bound on the inside of each
+    curve (curvature kappa (1/m): > 0 left-hand, inside on the left) moved in by
+    cfg.inside_margin_m where |kappa| > cfg.inside_margin_kappa (on the curves of
+    cfg.inside_margin_sides), as far as the section is wider than the car + 0.1 m."""
+    if cfg.inside_margin_sides not in ("both", "right", "left"):
+        raise ValueError(f"unknown MPCConfig.inside_margin_sides {cfg.inside_margin_sides!r}; "
+                         f"expected 'both', 'right' or 'left'")
+    room = np.maximum(hi - lo - (cfg.width_m + 0.1), 0.0)
+    add = np.minimum(float(cfg.inside_margin_m), room)
+    k = float(cfg.inside_margin_kappa)
+    right = (kappa < -k) & (cfg.inside_margin_sides != "left")
+    left = (kappa > k) & (cfg.inside_margin_sides != "right")
+    return lo + np.where(right, add, 0.0), hi - np.where(left, add, 0.0)
+
+
 def stage_data(cor: Corridor, X: np.ndarray, cfg: MPCConfig, target_speed: float,
                s_pts_guess: np.ndarray | None = None, stop: StopLine | None = None,
                tight: np.ndarray | None = None) -> StageData:
@@ -536,6 +561,8 @@ def stage_data(cor: Corridor, X: np.ndarray, cfg: MPCConfig, target_speed: float
     if stop is None:
         stop = stop_line(cor, float(X[0, 3]), 0.0, cfg)
     lo_w, hi_w = cor.windowed_bounds(cfg.bound_window_m)
+    if cfg.inside_margin_m > 0:
+        lo_w, hi_w = inside_margin(lo_w, hi_w, cor.curvature, cfg)
     M, DM = cor.fields()
     D, L2s, LOT, HIT = cor.segments()
     # beyond the last passable section (the usable length) the corridor is too narrow or unknown:
@@ -1319,6 +1346,8 @@ class MPC:
         self.backend = backend
         self.warm = warm_start
         self.impl = OsqpMPC(cfg, warm_start) if backend == "osqp" else CasadiMPC(cfg)
+        self._inside_on = True  # this solve applies cfg.inside_margin_m (solve(inside_margin=))
+        self._cfg_no_inside = replace(cfg, inside_margin_m=0.0)
         self._prev: tuple[np.ndarray, np.ndarray, np.ndarray | None] | None = None  # X, U, z
         self._fail_status = ""
         self._fail_soft = False  # the failed QP had no hard corridor rows
@@ -1383,15 +1412,18 @@ class MPC:
     # ---- solve --------------------------------------------------------------------------------
     def solve(self, corridor: Corridor, speed: float, target_speed: float,
               u_prev=(0.0, 0.0), guess=None, iterations: int | None = None,
-              hard_stages: int | None = None, rewarm_after_brake: bool | None = None) -> MPCResult:
+              hard_stages: int | None = None, rewarm_after_brake: bool | None = None,
+              inside_margin: bool = True) -> MPCResult:
         """Plan from the ego state (0, 0, 0, speed) inside `corridor`.
 
         guess: (X (T+1, 4), U (T, 2)) linearisation/initial point in this ego frame (e.g. from
         `shifted_guess`); None: cold start along the centre line. iterations: SQP iterations
         (OSQP) or outer iterations (CasADi); default cold/warm counts from the config.
         rewarm_after_brake: this solve's MPCConfig.rewarm_after_brake (None: the config's).
+        inside_margin: False: this solve ignores MPCConfig.inside_margin_m.
         """
         rewarm = self.cfg.rewarm_after_brake if rewarm_after_brake is None else bool(rewarm_after_brake)
+        self._inside_on = bool(inside_margin)
         osqp_ms0 = getattr(self.impl, "osqp_ms", None)
         res = self._solve_safe(corridor, speed, target_speed, u_prev, guess, iterations, hard_stages, rewarm)
         # wall time inside OSQP itself (matrix updates, warm start, ADMM) for this solve; None for CasADi
@@ -1651,7 +1683,8 @@ class MPC:
         """One SQP (OSQP) or outer (CasADi) iteration at st.Xq/st.Uq; updates st. Returns "ok",
         "fail" (no usable first solution: the caller brakes) or "stop" (keep the last iterate)."""
         cfg = self.cfg
-        sd = stage_data(st.cor, st.Xq, cfg, st.vt, st.s_pts, st.stop, st.tight)
+        sd = stage_data(st.cor, st.Xq, cfg if self._inside_on else self._cfg_no_inside, st.vt, st.s_pts, st.stop,
+                        st.tight)
         st.s_pts = sd.s_all
         hard_k = st.hard
         if st.hard > 0 and sd.hard_violation(st.hard) > cfg.hard_precheck_m:

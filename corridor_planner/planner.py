@@ -91,7 +91,9 @@ class PlannerConfig:
     corridor: CorridorConfig = field(default_factory=CorridorConfig)
     manoeuvre: ManoeuvreConfig = field(default_factory=ManoeuvreConfig)
     selector: SelectorConfig = field(default_factory=SelectorConfig)
-    mpc: MPCConfig = field(default_factory=MPCConfig)
+    # the MPC; at junctions (inside_margin_contexts) it keeps 0.25 m off the inside edge of
+    # right-hand curves (MPCConfig.inside_margin_m; see approach_speed_caps)
+    mpc: MPCConfig = field(default_factory=lambda: MPCConfig(inside_margin_m=0.25, inside_margin_sides="right"))
     obstacle_stop: ObstacleStopConfig = field(default_factory=ObstacleStopConfig)
     # at a junction the car waits where the model's yield head says (corridor_planner.yield_stop)
     yield_stop: YieldStopConfig = field(default_factory=YieldStopConfig)
@@ -133,10 +135,16 @@ class PlannerConfig:
     min_target_speed_mps: float = 3.0  # target_speed=None holds max(speed, this)
     # ((command, m/s), ...): in the "intersection" context the target speed is capped at this
     # while the command is carried out (a finished turn is planned for go_straight, uncapped).
-    # A slower approach keeps the car able to stop at the yield line for longer. Off: right
-    # turns capped at 4 or 5 m/s collided less but left the road more (README, Closed loop,
-    # session 21)
-    approach_speed_caps: tuple = ()
+    # A slower approach keeps the car able to stop at the yield line for longer: the yield head
+    # misses cars coming from the left on right turns until they are near, and a fast ego is
+    # committed by then. Together with mpc.inside_margin_m on right-hand curves (a slow car
+    # otherwise follows the corridors' cut corner over the kerb): right turns on seeds
+    # 9000-9019 3 / 1 / 17 / 0 -> 0 / 2 / 18 / 2 (collisions / off-road / successes / timeouts),
+    # on fresh 9995-10014 3 / 4 / 17 / 0 -> 0 / 1 / 20 / 0 (README, Closed loop, session 21)
+    approach_speed_caps: tuple = (("turn_right", 4.0),)
+    # contexts in which the MPC applies mpc.inside_margin_m (elsewhere its solves ignore it): on a
+    # tight synthetic right turn 3 m wide with no context it stopped the car in the turn
+    inside_margin_contexts: tuple[str, ...] = ("intersection",)
     max_speed_mps: float = 60.0  # larger |speed| is rejected as a bad input
     # the model (plan(image, ...)): K samples, of them template_samples unconditioned from the
     # command's noise template (the rest with the command token); seed + frame index per call
@@ -845,7 +853,8 @@ class CorridorPlanner:
             status = "fallback_brake"
         else:
             res = self.mpc.solve(cor, v_plan, target, self._u_prev, guess,
-                                 rewarm_after_brake=False if context in self.cfg.hold_brake_contexts else None)
+                                 rewarm_after_brake=False if context in self.cfg.hold_brake_contexts else None,
+                                 inside_margin=context in self.cfg.inside_margin_contexts)
             status = res.status if sel.mode == "selected" or res.status.startswith("braking") else sel.mode
         timings["mpc"] = _ms(t1)
         # outputs

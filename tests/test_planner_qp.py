@@ -364,3 +364,48 @@ def test_duality_gap_check_is_off_only_for_warm_solves(turn_corridor):
 def test_unknown_rescue_guess_is_refused():
     with pytest.raises(ValueError, match="rescue_guess"):
         MPC(MPCConfig(rescue_guess="nearest"))
+
+
+def test_inside_margin_moves_only_the_inside_bound_of_a_curve():
+    from corridor_planner.mpc import inside_margin
+
+    cfg = MPCConfig(inside_margin_m=0.25, inside_margin_sides="both")  # room beyond the car's width + 0.1 m
+    w = cfg.width_m
+    lo = np.array([-1.75, -1.75, -1.75, -(w + 0.2) / 2])
+    hi = np.array([1.75, 1.75, 1.75, (w + 0.2) / 2])
+    kappa = np.array([0.0, -0.12, 0.12, -0.12])  # straight, right-hand, left-hand, right-hand but narrow
+    lo2, hi2 = inside_margin(lo, hi, kappa, cfg)
+    np.testing.assert_allclose(lo2 - lo, [0.0, 0.25, 0.0, 0.1], atol=1e-12)  # the narrow one: its room only
+    np.testing.assert_allclose(hi - hi2, [0.0, 0.0, 0.25, 0.0], atol=1e-12)
+    assert (hi2 - lo2 >= w + 0.1 - 1e-12).all()
+    # a gentle curve (under inside_margin_kappa) leaves the bounds alone
+    lo3, hi3 = inside_margin(lo, hi, np.full(4, -0.04), cfg)
+    np.testing.assert_array_equal(lo3, lo)
+    np.testing.assert_array_equal(hi3, hi)
+    # one side only: the right-hand curves' inside bound moves, the left-hand curve's stays
+    lo4, hi4 = inside_margin(lo, hi, kappa, MPCConfig(inside_margin_m=0.25, inside_margin_sides="right"))
+    np.testing.assert_allclose(lo4 - lo, [0.0, 0.25, 0.0, 0.1], atol=1e-12)
+    np.testing.assert_array_equal(hi4, hi)
+    with pytest.raises(ValueError, match="inside_margin_sides"):
+        inside_margin(lo, hi, kappa, MPCConfig(inside_margin_m=0.25, inside_margin_sides="inner"))
+    assert MPCConfig().inside_margin_m == 0.0  # the MPC alone: off
+    from corridor_planner import PlannerConfig
+
+    d = PlannerConfig().mpc  # the planner's: right-hand curves at junctions (README, Closed loop, session 21)
+    assert (d.inside_margin_m, d.inside_margin_sides) == (0.25, "right")
+    assert PlannerConfig().inside_margin_contexts == ("intersection",)
+
+
+def test_a_solve_without_the_inside_margin_is_the_plain_solve():
+    """MPC.solve(inside_margin=False) (the planner outside PlannerConfig.inside_margin_contexts)
+    plans exactly as a config without the margin, on a right turn whose curvature (0.069 1/m)
+    is above inside_margin_kappa."""
+    cor = build_corridor(corridor_polygon(path_poses("right_turn", 60.0), 1.75))
+    on = MPCConfig(inside_margin_m=0.25, inside_margin_sides="right")
+    assert float(cor.curvature.min()) < -on.inside_margin_kappa
+    mpc = MPC(on)
+    a = mpc.solve(cor, 5.0, 5.0, inside_margin=False)
+    b = MPC(MPCConfig(inside_margin_m=0.0)).solve(cor, 5.0, 5.0)
+    assert a.ok and b.ok
+    np.testing.assert_array_equal(a.states, b.states)
+    np.testing.assert_array_equal(a.controls, b.controls)
