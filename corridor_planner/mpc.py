@@ -1659,21 +1659,23 @@ class MPC:
         footprint leaves the corridor by more than cfg.rewarm_depth_m and the centre line's leaves
         less -> (X, U, "warm" | "centre_line" | "centre_line_after_brake" | "centre_line_standing")."""
         cfg = self.cfg
-        if standing:
+
+        def centre_line():
             Xc, Uc = initial_guess(x0, cor, cfg, vt, stop)
             Uc = rate_feasible(Uc, u_prev, cfg)
             if cfg.relinearize_on_rollout:
                 Xc, Uc = rollout_clamped(x0, Uc, cfg.dt, cfg.wheelbase_m)
+            return Xc, Uc
+
+        if standing:
+            Xc, Uc = centre_line()
             if float(np.max(Xc[:, 3])) > 2.0 * cfg.rewarm_standing_mps:
                 return Xc, Uc, "centre_line_standing"
         if not after_brake:
             d_warm = corner_depth(Xq[1:], cor.polygon, cfg.length_m, cfg.width_m)
             if d_warm <= cfg.rewarm_depth_m:
                 return Xq, Uq, "warm"
-        Xc, Uc = initial_guess(x0, cor, cfg, vt, stop)
-        Uc = rate_feasible(Uc, u_prev, cfg)
-        if cfg.relinearize_on_rollout:
-            Xc, Uc = rollout_clamped(x0, Uc, cfg.dt, cfg.wheelbase_m)
+        Xc, Uc = centre_line()
         if after_brake:
             return Xc, Uc, "centre_line_after_brake"
         d_c = corner_depth(Xc[1:], cor.polygon, cfg.length_m, cfg.width_m)

@@ -73,7 +73,7 @@ from corridor_planner.obstacle_tracks import (ObstacleTrackConfig, ObstacleTrack
                                               detect_obstacles)
 from corridor_planner.yield_stop import YieldGate, YieldHistory, YieldStopConfig
 from perception.camera import CameraRig, default_rig
-from perception.commands import COMMANDS, command_id
+from perception.commands import COMMANDS, command_id, command_value_pairs
 from perception.contour import N_POINTS
 
 CorridorSource = Callable[[np.ndarray, str], np.ndarray]
@@ -156,19 +156,8 @@ class PlannerConfig:
     torch_threads: int | None = None  # torch intra-op threads while sampling (None: leave torch's)
 
     def __post_init__(self):
-        pairs = []
-        for item in self.approach_speed_caps:
-            if not isinstance(item, (tuple, list)) or len(item) != 2:
-                raise ValueError(f"approach_speed_caps: expected (command, m/s) pairs, got {item!r}")
-            cmd, v = item
-            if cmd not in COMMANDS:
-                raise ValueError(f"approach_speed_caps: unknown command {cmd!r}; commands: {', '.join(COMMANDS)}")
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
-                raise ValueError(f"approach_speed_caps: the cap of {cmd} must be a speed > 0 m/s, got {v!r}")
-            pairs.append((str(cmd), float(v)))
-        if len({c for c, _ in pairs}) != len(pairs):
-            raise ValueError(f"approach_speed_caps: a command is named twice in {self.approach_speed_caps!r}")
-        object.__setattr__(self, "approach_speed_caps", tuple(pairs))
+        object.__setattr__(self, "approach_speed_caps", command_value_pairs(
+            self.approach_speed_caps, "approach_speed_caps", 0.0, math.inf, "a speed > 0 m/s", low_inclusive=False))
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -760,9 +749,7 @@ class CorridorPlanner:
         v_plan = max(0.0, v)
         target = max(v_plan, cfg.min_target_speed_mps) if vt is None else max(0.0, vt)
         if context == "intersection":
-            for c_cap, v_cap in cfg.approach_speed_caps:
-                if c_cap == cmd:
-                    target = min(target, float(v_cap))
+            target = min(target, dict(cfg.approach_speed_caps).get(cmd, math.inf))
         # corridors and manoeuvres
         t1 = time.perf_counter()
         cands: list[Candidate] = []

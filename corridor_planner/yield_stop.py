@@ -51,29 +51,14 @@ class YieldStopConfig:
     vehicle_length_m: float = EGO_LENGTH
 
     def __post_init__(self):
-        from perception.commands import COMMANDS
+        from perception.commands import command_value_pairs
 
-        pairs = []
-        for item in self.command_thresholds:
-            if not isinstance(item, (tuple, list)) or len(item) != 2:
-                raise ValueError(f"yield_stop.command_thresholds: expected (command, threshold) pairs, got {item!r}")
-            cmd, t = item
-            if cmd not in COMMANDS:
-                raise ValueError(f"yield_stop.command_thresholds: unknown command {cmd!r}; commands: {', '.join(COMMANDS)}")
-            if isinstance(t, bool) or not isinstance(t, (int, float)) or not 0.0 <= float(t) <= 1.0:
-                raise ValueError(f"yield_stop.command_thresholds: the threshold of {cmd} must be a probability "
-                                 f"in [0, 1], got {t!r}")
-            pairs.append((str(cmd), float(t)))
-        if len({c for c, _ in pairs}) != len(pairs):
-            raise ValueError(f"yield_stop.command_thresholds: a command is named twice in {self.command_thresholds!r}")
-        object.__setattr__(self, "command_thresholds", tuple(pairs))
+        object.__setattr__(self, "command_thresholds", command_value_pairs(
+            self.command_thresholds, "yield_stop.command_thresholds", 0.0, 1.0, "a probability in [0, 1]"))
 
     def threshold_for(self, command: str | None) -> float | None:
         """The threshold set for `command` (command_thresholds, else `threshold`; None: the head's)."""
-        for cmd, t in self.command_thresholds:
-            if cmd == command:
-                return t
-        return self.threshold
+        return dict(self.command_thresholds).get(command, self.threshold)
 
     def to_dict(self) -> dict:
         return asdict(self)
