@@ -123,19 +123,32 @@ class ContourDiffPolicy:
         """s: how long before the image the yield head's earlier image is (None: one image, or no head)."""
         return None if self.yield_head is None else self.yield_head.config.history_lag_s
 
-    def _yield(self, f8: torch.Tensor, command, speed, f8_prev: torch.Tensor | None = None
+    @property
+    def yield_on_pixels(self) -> bool:
+        """True when the yield head reads the image's pixels (its own CNN), not the stride-8 features."""
+        return self.yield_head is not None and self.yield_head.config.input == "pixels"
+
+    def _yield_input(self, x_img: torch.Tensor, f8: torch.Tensor | None = None) -> torch.Tensor:
+        """What the yield head reads for these images (B, H, W, 3) uint8: the images themselves for a
+        head on pixels, else their stride-8 features (f8 when already computed)."""
+        if self.yield_on_pixels:
+            return x_img
+        return self._net.encode(x_img).f8 if f8 is None else f8
+
+    def _yield(self, x: torch.Tensor, command, speed, x_prev: torch.Tensor | None = None
                ) -> tuple[np.ndarray, np.ndarray]:
+        """x / x_prev: the head's input (see _yield_input) for the images and the earlier ones."""
         if self.yield_head is None:
             raise ValueError("this checkpoint has no yield head (train one: python -m perception.yield_head)")
-        B = f8.shape[0]
+        B = x.shape[0]
         if command is None:
             raise ValueError("the yield decision needs a command")
         sp = torch.as_tensor(np.broadcast_to(np.asarray(speed, dtype=np.float32), (B,)).copy())
         if not torch.isfinite(sp).all():
             raise ValueError(f"yield speed must be finite (m/s), got {speed!r}")
-        if f8_prev is not None and self.yield_history_lag_s is None:
-            f8_prev = None  # a one-image head: the earlier features are not used
-        lg, stop = self.yield_head(f8, self._commands(command, B), sp, f8_prev)
+        if x_prev is not None and self.yield_history_lag_s is None:
+            x_prev = None  # a one-image head: the earlier input is not used
+        lg, stop = self.yield_head(x, self._commands(command, B), sp, x_prev)
         return torch.sigmoid(lg).float().numpy(), stop.float().numpy()
 
     @torch.inference_mode()
@@ -152,8 +165,8 @@ class ContourDiffPolicy:
             xp = self._images(history)
             if xp.shape != x.shape:
                 raise ValueError(f"history images are {tuple(xp.shape)}, the images {tuple(x.shape)}")
-            prev = self._net.encode(xp).f8
-        return self._yield(self._net.encode(x).f8, command, speed, prev)
+            prev = self._yield_input(xp)
+        return self._yield(self._yield_input(x), command, speed, prev)
 
     def _obstacle_prob(self, f8: torch.Tensor, hw: tuple[int, int]) -> torch.Tensor:
         if self.obstacle_head is None:
@@ -205,10 +218,11 @@ class ContourDiffPolicy:
         bool, or "predicted" (the obstacle head's). timesteps: an explicit DDIM
         schedule (strictly decreasing, e.g. [49, 10, 0]) instead of `steps` / the final timestep
         (DDIM from noise only). yield_speed: the ego's speed (m/s): also return the yield head's
-        (probability (B,), stop distance (B,) m, the image features (a tensor to pass as a later
-        call's yield_history)) from the same image features (see predict_yield), after the obstacle
-        probabilities; yield_history: the features that an earlier call returned for the image
-        `yield_history_lag_s` before (None: none). See the module docstring for the options."""
+        (probability (B,), stop distance (B,) m, the head's input: the image features, or the
+        images for a head on pixels (a tensor to pass as a later call's yield_history)) from the same
+        encoder pass (see predict_yield), after the obstacle probabilities; yield_history: the input
+        that an earlier call returned for the image `yield_history_lag_s` before (None: none). See
+        the module docstring for the options."""
         s = self.sampling
         k = k or s.k
         sampler = sampler or s.sampler
@@ -225,12 +239,14 @@ class ContourDiffPolicy:
         ctx = m.repeat(ctx0, k)
         yld = None
         if yield_speed is not None:
+            yin = self._yield_input(x_img, ctx0.f8)
             prev = None
             if yield_history is not None:
                 prev = torch.as_tensor(yield_history)
-                if prev.shape != ctx0.f8.shape:
-                    raise ValueError(f"yield_history: features {tuple(prev.shape)}, this image's {tuple(ctx0.f8.shape)}")
-            yld = (*self._yield(ctx0.f8, command, yield_speed, prev), ctx0.f8)
+                if prev.shape != yin.shape:
+                    raise ValueError(f"yield_history: {tuple(prev.shape)}, this image's {tuple(yin.shape)}")
+            # images are kept as a copy: the caller may reuse its image buffer for the next frame
+            yld = (*self._yield(yin, command, yield_speed, prev), yin.clone() if self.yield_on_pixels else yin)
         want_pred = isinstance(obstacle_masks, str)
         if want_pred and obstacle_masks != "predicted":
             raise ValueError(f"obstacle_masks must be an array or 'predicted', got {obstacle_masks!r}")

@@ -18,6 +18,13 @@ data's `prev_image`, written by `collect` / `dagger --history-lag STEPS`; at run
 keeps the features of its earlier calls). Without an earlier image (an episode's first call)
 f8_prev = f8, as in the data, whose first frames' earlier image is the episode's first.
 
+With `input="pixels"` (`--input pixels`, session 22) the head reads the image instead of the
+features, through a CNN of its own (four stride-2 convolutions with batch norm, a 1 x 1 to
+`channels`, flattened into the same MLP; with history its input is [image, image - earlier image]):
+a car 40 m down the crossing road is a few pixels, under one stride-8 cell. It takes 2.5 ms per call
+on one core (5.4 ms with history; the head on features 0.7 ms) and is trained the same way (the
+images are kept in memory as uint8).
+
 The stop distance is the front bumper's arc length (m) from the ego's centre along its route
 (the corridor planner's `stop_line_m`). The head is trained with the ContourDiff weights frozen
 (`python -m perception.yield_head`), so a checkpoint with a head samples exactly the corridors it
@@ -50,6 +57,7 @@ from perception.commands import COMMANDS, command_id
 
 PREFIX = "yield_head."
 JUNCTION_COMMANDS = ("turn_left", "turn_right", "go_straight")
+INPUTS = ("features", "pixels")
 
 
 @dataclass(frozen=True)
@@ -64,15 +72,41 @@ class YieldHeadConfig:
     threshold: float = 0.5  # probability above which the ego yields (the planner's default)
     # s: the head also gets the features of the image this long before (None: one image only)
     history_lag_s: float | None = None
+    # what the head reads: "features", the encoder's stride-8 map (feature_hw); "pixels", the image
+    # itself through a CNN of its own (image_hw), as fine as the image: a car 40 m down the crossing
+    # road is a few pixels, under one stride-8 cell (session 22)
+    input: str = "features"
+    image_hw: tuple[int, int] | None = None  # "pixels": the image's (H, W) (training sets it from the rig)
+    pixel_channels: tuple[int, ...] = (24, 32, 48, 64)  # "pixels": the stride-2 convolutions' widths
+    pixel_mean: float = 0.45  # "pixels": the image's normalisation (of values in [0, 1]) ...
+    pixel_std: float = 0.25
+    pixel_diff_scale: float = 0.1  # ... and of its difference with the earlier image
+
+    def __post_init__(self):
+        if self.input not in INPUTS:
+            raise ValueError(f"yield head input must be one of {INPUTS}, got {self.input!r}")
+        if self.input == "pixels" and not self.pixel_channels:
+            raise ValueError("a yield head on pixels needs at least one convolution (pixel_channels)")
 
     def to_dict(self) -> dict:
         return asdict(self)
 
+    @classmethod
+    def from_dict(cls, d: dict) -> "YieldHeadConfig":
+        """The config as saved in a checkpoint (JSON lists back to tuples; older heads: features)."""
+        d = dict(d)
+        for k in ("feature_hw", "image_hw", "pixel_channels"):
+            if d.get(k) is not None:
+                d[k] = tuple(d[k])
+        return cls(**d)
+
 
 class YieldHead(nn.Module):
-    """Stride-8 features (B, C8, h, w), command ids (B,), ego speed (B,) m/s[, the features of the
-    image history_lag_s earlier (B, C8, h, w) or None] -> (yield logits (B,), stop distances (B,) m,
-    >= 0)."""
+    """A yield decision from one image (and optionally the one history_lag_s earlier).
+
+    input "features": stride-8 features (B, C8, h, w) float; "pixels": the images (B, H, W, 3)
+    uint8 RGB. With command ids (B,), ego speed (B,) m/s[, the same input for the earlier image or
+    None] -> (yield logits (B,), stop distances (B,) m, >= 0)."""
 
     def __init__(self, in_channels: int, config: YieldHeadConfig = YieldHeadConfig()):
         super().__init__()
@@ -81,42 +115,77 @@ class YieldHead(nn.Module):
         lag = config.history_lag_s
         if lag is not None and not (math.isfinite(lag) and lag > 0):
             raise ValueError(f"history_lag_s must be a time > 0 s or None, got {lag!r}")
-        n_in = in_channels * (1 if lag is None else 2)
-        self.conv = nn.Sequential(nn.Conv2d(n_in, c, 1), nn.ReLU(inplace=True),
-                                  nn.Conv2d(c, c, 3, stride=2, padding=1), nn.ReLU(inplace=True))
-        h, w = config.feature_hw
-        n = c * ((h + 1) // 2) * ((w + 1) // 2)
+        k_in = 1 if lag is None else 2
+        if config.input == "pixels":
+            if config.image_hw is None or len(config.image_hw) != 2 or min(config.image_hw) < 1:
+                raise ValueError(f"a yield head on pixels needs image_hw (H, W), got {config.image_hw!r}")
+            layers, n_in = [], 3 * k_in
+            for i, co in enumerate(config.pixel_channels):  # stride 2 each; the first 5 x 5
+                ks = 5 if i == 0 else 3
+                layers += [nn.Conv2d(n_in, co, ks, stride=2, padding=ks // 2), nn.BatchNorm2d(co),
+                           nn.ReLU(inplace=True)]
+                n_in = co
+            self.conv = nn.Sequential(*layers, nn.Conv2d(n_in, c, 1), nn.ReLU(inplace=True))
+            h, w = config.image_hw
+            for _ in config.pixel_channels:
+                h, w = (h + 1) // 2, (w + 1) // 2
+            n = c * h * w
+        else:
+            self.conv = nn.Sequential(nn.Conv2d(in_channels * k_in, c, 1), nn.ReLU(inplace=True),
+                                      nn.Conv2d(c, c, 3, stride=2, padding=1), nn.ReLU(inplace=True))
+            h, w = config.feature_hw
+            n = c * ((h + 1) // 2) * ((w + 1) // 2)
         self.mlp = nn.Sequential(nn.Linear(n + len(COMMANDS) + 1, config.hidden), nn.ReLU(inplace=True),
                                  nn.Dropout(config.dropout), nn.Linear(config.hidden, 2))
 
-    def forward(self, f8: torch.Tensor, command: torch.Tensor, speed: torch.Tensor,
-                f8_prev: torch.Tensor | None = None):
-        if tuple(f8.shape[-2:]) != tuple(self.config.feature_hw):
-            raise ValueError(f"yield head: features are {tuple(f8.shape[-2:])}, the head was built for "
-                             f"{tuple(self.config.feature_hw)}")
-        if self.config.history_lag_s is not None:
-            prev = f8 if f8_prev is None else f8_prev
-            if prev.shape != f8.shape:
-                raise ValueError(f"yield head: earlier features are {tuple(prev.shape)}, the image's {tuple(f8.shape)}")
-            f8 = torch.cat([f8, f8 - prev.to(f8.dtype)], 1)
-        elif f8_prev is not None:
-            raise ValueError("this yield head sees one image (history_lag_s None); got earlier features")
-        z = self.conv(f8).flatten(1)
+    def _check(self, x: torch.Tensor, what: str) -> None:
+        cfg = self.config
+        if cfg.input == "pixels":
+            if x.dtype != torch.uint8 or x.ndim != 4 or tuple(x.shape[1:]) != (*cfg.image_hw, 3):
+                raise ValueError(f"yield head on pixels: {what} must be (B, {cfg.image_hw[0]}, {cfg.image_hw[1]}, 3) "
+                                 f"uint8, got {tuple(x.shape)} {x.dtype}")
+        elif tuple(x.shape[-2:]) != tuple(cfg.feature_hw):
+            raise ValueError(f"yield head: {what} are {tuple(x.shape[-2:])}, the head was built for "
+                             f"{tuple(cfg.feature_hw)}")
+
+    def _pixels(self, x: torch.Tensor, prev: torch.Tensor | None) -> torch.Tensor:
+        cfg = self.config
+        a = x.permute(0, 3, 1, 2).float() / 255.0
+        z = (a - cfg.pixel_mean) / cfg.pixel_std
+        if prev is None:
+            return z
+        b = prev.permute(0, 3, 1, 2).float() / 255.0
+        return torch.cat([z, (a - b) / cfg.pixel_diff_scale], 1)
+
+    def forward(self, x: torch.Tensor, command: torch.Tensor, speed: torch.Tensor,
+                x_prev: torch.Tensor | None = None):
+        cfg = self.config
+        self._check(x, "features" if cfg.input == "features" else "images")
+        prev = None
+        if cfg.history_lag_s is not None:
+            prev = x if x_prev is None else x_prev
+            if prev.shape != x.shape:
+                raise ValueError(f"yield head: the earlier input is {tuple(prev.shape)}, the image's {tuple(x.shape)}")
+        elif x_prev is not None:
+            raise ValueError("this yield head sees one image (history_lag_s None); got an earlier input")
+        if cfg.input == "pixels":
+            z = self._pixels(x, prev)
+        else:
+            z = x if prev is None else torch.cat([x, x - prev.to(x.dtype)], 1)
+        z = self.conv(z).flatten(1)
         onehot = F.one_hot(command.long().clamp(0, len(COMMANDS) - 1), len(COMMANDS)).to(z.dtype)
-        v = (speed.to(z.dtype) / self.config.speed_scale_mps)[:, None]
-        if not self.config.use_speed:
+        v = (speed.to(z.dtype) / cfg.speed_scale_mps)[:, None]
+        if not cfg.use_speed:
             v = torch.zeros_like(v)
         o = self.mlp(torch.cat([z, onehot, v], 1))
-        return o[:, 0], F.softplus(o[:, 1]) * self.config.stop_scale_m
+        return o[:, 0], F.softplus(o[:, 1]) * cfg.stop_scale_m
 
 
 def head_from_tensors(extra: dict[str, torch.Tensor], config: dict, in_channels: int) -> YieldHead | None:
     """The head stored in a checkpoint (extra tensors `yield_head.*`, config["yield_head"]), or None."""
     if "yield_head" not in config:
         return None
-    d = dict(config["yield_head"]["config"])
-    d["feature_hw"] = tuple(d["feature_hw"])
-    head = YieldHead(in_channels, YieldHeadConfig(**d))
+    head = YieldHead(in_channels, YieldHeadConfig.from_dict(config["yield_head"]["config"]))
     sd = {k[len(PREFIX):]: v for k, v in extra.items() if k.startswith(PREFIX)}
     if not sd:
         raise ValueError("config.json names a yield head but the weights file has no yield_head.* tensors")
@@ -243,37 +312,49 @@ def _episodes(data_dirs, cfg: YieldTrainConfig):
 
 @torch.inference_mode()
 def precompute(policy, data_dirs, cfg: YieldTrainConfig, progress: bool = True) -> dict:
-    """Frozen stride-8 features (float16) and labels of every frame, split by episode.
-    -> {"train"/"val": {"f8": (F, C, h, w), "command": (F,), "speed": (F,), "stop": (F,) (NaN: go)
-    [, "f8_prev": (F, C, h, w): the earlier images' (cfg.history)]}, "history_lag_s": s or None}."""
+    """The head's inputs and labels of every frame, split by episode: the frozen stride-8 features
+    (float16) for a head on features, the images themselves (uint8) for one on pixels.
+    -> {"train"/"val": {"x": (F, C, h, w) features or (F, H, W, 3) images, "command": (F,),
+    "speed": (F,), "stop": (F,) (NaN: go)[, "x_prev": the same for the earlier images
+    (cfg.history)]}, "history_lag_s": s or None}."""
     net = policy._net
-    keys = ("f8", "command", "speed", "stop") + (("f8_prev",) if cfg.history else ())
+    pixels = cfg.head.input == "pixels"
+    keys = ("x", "command", "speed", "stop") + (("x_prev",) if cfg.history else ())
     out = {p: {k: [] for k in keys} for p in ("train", "val")}
     lags = set()
-    bar = tqdm(desc="features", unit="fr", disable=not progress, file=sys.stderr, mininterval=2)
+    bar = tqdm(desc="images" if pixels else "features", unit="fr", disable=not progress, file=sys.stderr,
+               mininterval=2)
     for part, img, cmd, speed, stop, prev, lag in _episodes(data_dirs, cfg):
         lags.add(lag)
         if len(lags) > 1:
             raise ValueError(f"the data's earlier images have different lags: {sorted(lags)} s")
-        for i in range(0, len(img), cfg.encode_batch):
-            x = torch.from_numpy(np.ascontiguousarray(img[i:i + cfg.encode_batch]))
-            out[part]["f8"].append(net.encode(x).f8.half())
-            if prev is not None:
-                xp = torch.from_numpy(np.ascontiguousarray(prev[i:i + cfg.encode_batch]))
-                out[part]["f8_prev"].append(net.encode(xp).f8.half())
-            bar.update(len(x))
+        for name, arr in (("x", img), ("x_prev", prev)):
+            if arr is None:
+                continue
+            if pixels:
+                out[part][name].append(torch.from_numpy(np.ascontiguousarray(arr)))
+                continue
+            for i in range(0, len(arr), cfg.encode_batch):
+                x = torch.from_numpy(np.ascontiguousarray(arr[i:i + cfg.encode_batch]))
+                out[part][name].append(net.encode(x).f8.half())
+        bar.update(len(img))
         out[part]["command"].append(torch.from_numpy(cmd.astype(np.int64)))
         out[part]["speed"].append(torch.from_numpy(speed.astype(np.float32)))
         out[part]["stop"].append(torch.from_numpy(stop.astype(np.float32)))
     bar.close()
     res = {}
     for p, d in out.items():
-        if not d["f8"]:
+        if not d["x"]:
             raise ValueError(f"no {p} frames with yield labels (junction episodes written with yield_stop_m; need at "
                              f"least {cfg.val_every_nth_episode} episodes per folder for a validation split)")
         res[p] = {k: torch.cat(v) for k, v in d.items()}
     res["history_lag_s"] = lags.pop() if lags else None
     return res
+
+
+def _head_input(x: torch.Tensor) -> torch.Tensor:
+    """Stored inputs as the head takes them: float16 features to float32, uint8 images as they are."""
+    return x if x.dtype == torch.uint8 else x.float()
 
 
 def decision_weights(wait: torch.Tensor, group: torch.Tensor) -> torch.Tensor:
@@ -310,9 +391,9 @@ def loss_fn(logit, stop_pred, target_stop, pos_weight: float, stop_weight: float
 @torch.inference_mode()
 def validate(head: YieldHead, val: dict, threshold: float, batch: int = 256) -> dict:
     probs, stops = [], []
-    for i in range(0, len(val["f8"]), batch):
-        prev = val["f8_prev"][i:i + batch].float() if "f8_prev" in val else None
-        lg, st = head(val["f8"][i:i + batch].float(), val["command"][i:i + batch], val["speed"][i:i + batch], prev)
+    for i in range(0, len(val["x"]), batch):
+        prev = _head_input(val["x_prev"][i:i + batch]) if "x_prev" in val else None
+        lg, st = head(_head_input(val["x"][i:i + batch]), val["command"][i:i + batch], val["speed"][i:i + batch], prev)
         probs.append(torch.sigmoid(lg).numpy())
         stops.append(st.numpy())
     p, s = np.concatenate(probs), np.concatenate(stops)
@@ -350,7 +431,8 @@ def train_yield_head(checkpoint: str | None, data_dirs, out: str, cfg: YieldTrai
         if policy.yield_head is None:
             raise ValueError(f"--finetune: {src} has no yield head to start from")
         cfg = replace(cfg, head=policy.yield_head.config, history=policy.yield_head.config.history_lag_s is not None)
-    hcfg = YieldHeadConfig(**{**cfg.head.to_dict(), "feature_hw": (math.ceil(H / 8), math.ceil(W / 8))})
+    hcfg = YieldHeadConfig(**{**cfg.head.to_dict(), "feature_hw": (math.ceil(H / 8), math.ceil(W / 8)),
+                              "image_hw": (H, W) if cfg.head.input == "pixels" else None})
     cfg = YieldTrainConfig(**{**{k: getattr(cfg, k) for k in cfg.__dataclass_fields__}, "head": hcfg})
     run_cfg = json.loads(json.dumps({"checkpoint": str(src), "data": dirs, "train": cfg.to_dict()}))
     state_json = run / "state.json"
@@ -365,8 +447,10 @@ def train_yield_head(checkpoint: str | None, data_dirs, out: str, cfg: YieldTrai
     head = YieldHead(policy.model.encoder.out_channels[0], hcfg)
     if cfg.finetune:
         head.load_state_dict(policy.yield_head.state_dict())
-    if tuple(data["train"]["f8"].shape[-2:]) != hcfg.feature_hw:
-        raise ValueError(f"features are {tuple(data['train']['f8'].shape[-2:])}, expected {hcfg.feature_hw}")
+    got = tuple(data["train"]["x"].shape[1:3] if hcfg.input == "pixels" else data["train"]["x"].shape[-2:])
+    want = hcfg.image_hw if hcfg.input == "pixels" else hcfg.feature_hw
+    if got != tuple(want):
+        raise ValueError(f"the head's inputs are {got}, expected {tuple(want)}")
     opt = torch.optim.AdamW(head.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg.lr, total_steps=cfg.iters, pct_start=0.1)
     g = torch.Generator().manual_seed(cfg.seed)
@@ -381,7 +465,7 @@ def train_yield_head(checkpoint: str | None, data_dirs, out: str, cfg: YieldTrai
         torch.set_rng_state(t["rng.torch"])
         step = int(st["step"])
     tr = data["train"]
-    n = len(tr["f8"])
+    n = len(tr["x"])
     pos = float(torch.isfinite(tr["stop"]).float().mean())
     pos_weight = (1.0 - pos) / max(pos, 1e-6)  # the two decisions weigh alike
     frame_w = None
@@ -409,8 +493,8 @@ def train_yield_head(checkpoint: str | None, data_dirs, out: str, cfg: YieldTrai
     head.train()
     while step < cfg.iters:
         idx = torch.randint(0, n, (cfg.batch,), generator=g)
-        prev = tr["f8_prev"][idx].float() if cfg.history else None
-        lg, sp = head(tr["f8"][idx].float(), tr["command"][idx], tr["speed"][idx], prev)
+        prev = _head_input(tr["x_prev"][idx]) if cfg.history else None
+        lg, sp = head(_head_input(tr["x"][idx]), tr["command"][idx], tr["speed"][idx], prev)
         loss = loss_fn(lg, sp, tr["stop"][idx], pos_weight, cfg.stop_weight, hcfg.stop_scale_m,
                        None if frame_w is None else frame_w[idx])
         opt.zero_grad(set_to_none=True)
@@ -433,7 +517,7 @@ def train_yield_head(checkpoint: str | None, data_dirs, out: str, cfg: YieldTrai
     bar.close()
     head.eval()
     record = {"config": hcfg.to_dict(), "train": cfg.to_dict(), "data": dirs, "frames_train": int(n),
-              "frames_val": int(len(data["val"]["f8"])), "positives_train": pos, "val": last,
+              "frames_val": int(len(data["val"]["x"])), "positives_train": pos, "val": last,
               "source_checkpoint": str(src)}
     save_checkpoint_with_head(src, run / "checkpoint", PREFIX, "yield_head", head.state_dict(), record)
     return record
@@ -461,12 +545,17 @@ def main(argv: list[str] | None = None) -> int:
                     help="train on these junction commands' frames only (default: all three)")
     ap.add_argument("--finetune", action="store_true",
                     help="start from the checkpoint's own yield head (its configuration) instead of a new one")
+    ap.add_argument("--input", choices=INPUTS, default=YieldHeadConfig.input,
+                    help="what the head reads: the encoder's stride-8 features, or the image's pixels through a "
+                         "CNN of its own (finer: far cars are a few pixels)")
+    ap.add_argument("--weight-decay", type=float, default=YieldTrainConfig.weight_decay)
     ap.add_argument("--no-progress", action="store_true")
     a = ap.parse_args(argv)
     cfg = YieldTrainConfig(iters=a.iters, batch=a.batch, lr=a.lr, seed=a.seed, threads=a.threads,
+                           weight_decay=a.weight_decay,
                            history=a.history, standing_balance=a.standing_balance,
                            command_balance=a.command_balance, commands=tuple(a.commands), finetune=a.finetune,
-                           head=YieldHeadConfig(use_speed=not a.no_speed))
+                           head=YieldHeadConfig(use_speed=not a.no_speed, input=a.input))
     res = train_yield_head(a.checkpoint, a.data, a.out, cfg, progress=not a.no_progress)
     print(json.dumps(res["val"]))
     return 0

@@ -223,6 +223,11 @@ def test_bench_yield_head_scores_every_junction_frame(head_run, yield_data, plai
     # every frame falls in one speed bin
     assert sum(r["frames"] for r in res["per_speed_mps"].values()) == res["all"]["frames"]
     json.dumps(res)
+    # the training's held-out episodes only: every 3rd of the 6 turn_left episodes, as the head's
+    val = mod.bench([str(yield_data)], str(out / "checkpoint"), split="val", val_every=3)
+    assert val["split"].startswith("val") and val["all"]["frames"] == 2 * 24 == res["all"]["frames"] - 96
+    with pytest.raises(ValueError, match="unknown split"):
+        mod.bench([str(yield_data)], str(out / "checkpoint"), split="train")
     with pytest.raises(ValueError, match="no yield head"):
         mod.bench([str(yield_data)], str(plain_checkpoint))
 

@@ -84,11 +84,12 @@ def motion_runs(tmp_path_factory):
     ck = shipped_checkpoint_without(tmp_path_factory.mktemp("plain_h") / "ck", "yield_head")
     cfg = YieldTrainConfig(iters=200, batch=32, lr=3e-3, val_interval=100, ckpt_interval=100, val_every_nth_episode=3)
     out = {}
-    for name, hist in (("one", False), ("two", True)):
+    for name, hist, head in (("one", False, YieldHeadConfig()), ("two", True, YieldHeadConfig()),
+                             ("pix", True, YieldHeadConfig(input="pixels"))):
         torch.manual_seed(0)
         run = tmp_path_factory.mktemp(f"yh_{name}") / "run"
-        res = train_yield_head(str(ck), [str(d)], str(run), YieldTrainConfig(**{**cfg.__dict__, "history": hist}),
-                               progress=False)
+        res = train_yield_head(str(ck), [str(d)], str(run),
+                               YieldTrainConfig(**{**cfg.__dict__, "history": hist, "head": head}), progress=False)
         out[name] = (run, res)
     return d, ck, out
 
@@ -99,17 +100,31 @@ def test_only_a_head_with_the_earlier_image_learns_the_motion(motion_runs):
     assert two["config"]["history_lag_s"] == pytest.approx(0.3) and one["config"]["history_lag_s"] is None
     assert two["val"]["val_balanced_accuracy"] >= 0.9, two["val"]
     assert one["val"]["val_balanced_accuracy"] <= 0.75, one["val"]
+    # the same with a head that reads the pixels (its own CNN on the image and its difference)
+    pix = runs["pix"][1]
+    assert pix["config"]["input"] == "pixels" and tuple(pix["config"]["image_hw"]) == (96, 384)
+    assert pix["config"]["history_lag_s"] == pytest.approx(0.3)
+    assert pix["val"]["val_balanced_accuracy"] >= 0.9, pix["val"]
 
 
-def test_the_policy_feeds_the_earlier_features(motion_runs):
+@pytest.mark.parametrize("name", ["two", "pix"])
+def test_the_policy_feeds_the_earlier_features(motion_runs, name):
     d, _, runs = motion_runs
-    pol = ContourDiffPolicy.from_checkpoint(runs["two"][0] / "checkpoint")
+    pol = ContourDiffPolicy.from_checkpoint(runs[name][0] / "checkpoint")
+    assert pol.yield_on_pixels == (name == "pix")
     assert pol.yield_history_lag_s == pytest.approx(0.3)
     z = np.load(d / "ep_000002.npz")
     img, prev = z["image"][:6], z["prev_image"][:6]
     p_img, s_img = pol.predict_yield(img, "turn_left", 0.0, history=prev)
     assert ((p_img > 0.5) == np.isfinite(z["yield_stop_m"][:6])).all()
     *_, (_, _, f8_prev) = pol.predict(prev, "turn_left", k=1, seed=0, yield_speed=0.0)
+    if name == "pix":  # the head's input is the image itself, kept as a copy
+        assert f8_prev.dtype == torch.uint8
+        np.testing.assert_array_equal(f8_prev.numpy(), prev)
+        buf = prev.copy()
+        *_, (_, _, kept) = pol.predict(buf, "turn_left", k=1, seed=0, yield_speed=0.0)
+        buf[:] = 0  # the caller reuses its buffer
+        np.testing.assert_array_equal(kept.numpy(), prev)
     *_, (p_f, s_f, _) = pol.predict(img, "turn_left", k=1, seed=0, yield_speed=0.0, yield_history=f8_prev)
     np.testing.assert_allclose(p_f, p_img, atol=1e-5)
     np.testing.assert_allclose(s_f, s_img, atol=1e-4)
@@ -124,11 +139,12 @@ def test_the_policy_feeds_the_earlier_features(motion_runs):
         head(torch.randn(1, 8, 12, 48), torch.tensor([0]), torch.tensor([0.0]), torch.randn(1, 8, 12, 48))
 
 
-def test_the_planner_gives_the_head_the_call_lag_before(motion_runs):
+@pytest.mark.parametrize("name", ["two", "pix"])
+def test_the_planner_gives_the_head_the_call_lag_before(motion_runs, name):
     from corridor_planner import CorridorPlanner
 
     d, _, runs = motion_runs
-    pol = ContourDiffPolicy.from_checkpoint(runs["two"][0] / "checkpoint")
+    pol = ContourDiffPolicy.from_checkpoint(runs[name][0] / "checkpoint")
     z = np.load(d / "ep_000003.npz")
     imgs = z["image"][:6]
     cp = CorridorPlanner(policy=pol)
@@ -156,13 +172,14 @@ def test_training_with_history_needs_earlier_images(tmp_path, motion_runs):
                          YieldTrainConfig(iters=2, val_every_nth_episode=3, history=True), progress=False)
 
 
-def test_the_closed_loop_planner_gives_the_head_the_step_lag_before(motion_runs):
+@pytest.mark.parametrize("name", ["two", "pix"])
+def test_the_closed_loop_planner_gives_the_head_the_step_lag_before(motion_runs, name):
     from closed_loop.front_camera import FrontCamera, FrontCameraConfig
     from closed_loop.planners import ContourDiffPlanner
     from closed_loop.scenarios import SCENARIOS, make_env
 
     _, _, runs = motion_runs
-    ck = runs["two"][0] / "checkpoint"
+    ck = runs[name][0] / "checkpoint"
     sc = SCENARIOS["intersection"]
     env = make_env(sc, "turn_left", 3)
     u = env.unwrapped
@@ -180,3 +197,25 @@ def test_the_closed_loop_planner_gives_the_head_the_step_lag_before(motion_runs)
         assert pl.cp._last_plan.info["yield"]["prob"] == pytest.approx(float(want[0]), abs=1e-5), i
         env.step(a)
     env.close()
+
+
+def test_a_head_on_pixels_checks_its_config_and_input():
+    with pytest.raises(ValueError, match="input must be one of"):
+        YieldHeadConfig(input="rgb")
+    with pytest.raises(ValueError, match="image_hw"):
+        YieldHead(8, YieldHeadConfig(input="pixels"))
+    cfg = YieldHeadConfig(input="pixels", image_hw=(96, 384), history_lag_s=0.3)
+    assert YieldHeadConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
+    head = YieldHead(8, cfg).eval()
+    img = torch.from_numpy(np.random.default_rng(0).integers(0, 255, (2, 96, 384, 3)).astype(np.uint8))
+    lg, st = head(img, torch.tensor([0, 1]), torch.tensor([0.0, 3.0]), img)
+    assert lg.shape == (2,) and st.shape == (2,) and bool((st >= 0).all())
+    with pytest.raises(ValueError, match="uint8"):
+        head(img.float(), torch.tensor([0, 1]), torch.tensor([0.0, 3.0]))
+    with pytest.raises(ValueError, match="uint8"):
+        head(img[:, :48], torch.tensor([0, 1]), torch.tensor([0.0, 3.0]))
+    with pytest.raises(ValueError, match="earlier input"):
+        head(img, torch.tensor([0, 1]), torch.tensor([0.0, 3.0]), img[:1])
+    # no earlier image: the difference channels are zero, as with the image given as its own history
+    a, _ = head(img, torch.tensor([0, 1]), torch.tensor([0.0, 3.0]))
+    torch.testing.assert_close(a, lg)
