@@ -41,12 +41,10 @@ def bench(data_dirs, checkpoint=None, threshold: float | None = None, batch: int
     thr = float(pol.yield_head.config.threshold if threshold is None else threshold)
     if split not in ("all", "val"):
         raise ValueError(f"unknown split {split!r}; expected 'all' or 'val'")
-    # "all": every episode is scored (a split with no validation episodes); "val": the training's
-    # held-out episodes only (a head with an earlier image gets the data's prev_image, whose lag
-    # must be the head's)
+    # "all": every episode is scored; "val": only the training split's held-out episodes (a head
+    # with an earlier image gets the data's prev_image, whose lag must be the head's)
     lag = pol.yield_history_lag_s
-    cfg = YieldTrainConfig(history=lag is not None, val_every_nth_episode=val_every) if split == "val" else \
-        YieldTrainConfig(val_every_nth_episode=10 ** 9, history=lag is not None)
+    cfg = YieldTrainConfig(history=lag is not None, val_every_nth_episode=val_every)
     probs, stops, targets, cmds, speeds = [], [], [], [], []
     for part, img, cmd, speed, stop, prev, data_lag in _episodes(data_dirs, cfg):
         if split == "val" and part != "val":
