@@ -395,7 +395,7 @@ class TowCrashedTraffic(gym.Wrapper):
     highway-env never removes a crashed car, and its intersection traffic yields late (a 2 Hz
     check with a straight-line prediction), so two cars of the traffic now and then crash in the
     middle of the junction and block it for the rest of the episode: every junction timeout of the
-    expert on seeds 9900-9909 is one of those (the README's Closed loop, "Towing"). Until it is towed, a
+    expert on seeds 9900-9909 is one of those (docs/experiments/closed_loop.md, "Towing"). Until it is towed, a
     crashed car is an obstacle like any other. The ego (``controlled_vehicles``) is never removed.
 
     The clock is the env's own (``env.unwrapped.time`` [s]); the check runs after every ``step``.

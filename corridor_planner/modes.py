@@ -48,7 +48,7 @@ class SelectorConfig:
     # stop_memory_frames frames' (each less the distance driven since), so a stop line that one
     # frame's samples show holds for that many frames (0: off), in the planner contexts listed
     # (crossing traffic flickers in and out of the samples at a junction; on the highway the held
-    # stop lines slowed the car: README, "Stop memory")
+    # stop lines slowed the car: docs/experiments/closed_loop.md, "Stop memory")
     stop_memory_frames: int = 5
     stop_memory_contexts: tuple[str, ...] = ("intersection",)
 

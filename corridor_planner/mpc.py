@@ -77,7 +77,7 @@ class MPCConfig:
     # corridor that cuts the corner (its inside edge over the kerb) is not followed to its edge.
     # 0: off (the planner's default config turns it on at junctions: PlannerConfig.mpc,
     # inside_margin_contexts). Right-hand curves only there: on both sides the left turns left the
-    # road in 7 of 20 (seeds 9000-9019; README, Closed loop, session 21)
+    # road in 7 of 20 (seeds 9000-9019; docs/experiments/closed_loop.md, session 21)
     inside_margin_m: float = 0.0
     inside_margin_kappa: float = 0.05
     inside_margin_sides: str = "both"  # the curves it applies to: "both", "right" (right-hand) or "left"

@@ -32,7 +32,7 @@ yield_stop`). `Plan.info["yield"]` says what it decided ({prob, stop_m, decision
 compares the image with an earlier one (`history_lag_s`) gets the features of the call that long
 before (`yield_history`, a YieldHistory on the calls' `elapsed_s`; cleared by reset()).
 
-Two options, off by default (measured worse in closed loop; see the README): `PlannerConfig.
+Two options, off by default (measured worse in closed loop; docs/experiments/closed_loop.md): `PlannerConfig.
 ground_memory` (corridor_planner.ground_memory: the blind-zone fill leaves out ground an earlier
 frame saw outside every corridor; `Plan.info["blind_zone"]`) and `PlannerConfig.obstacle_tracks`
 (corridor_planner.obstacle_tracks: the mask's blobs tracked across calls; in its contexts the
@@ -130,7 +130,7 @@ class PlannerConfig:
     # into the grass: the training episodes end 20 m into it). The rest of the bend still
     # qualifies for go_straight (a heading change under manoeuvre.turn_deg); a second turn does
     # not. The junction's turns are 90 degrees (80, 85, 87 and off measured on seeds 9000-9019:
-    # README, Closed loop). None: off
+    # docs/experiments/closed_loop.md, session 20). None: off
     turn_done_deg: float | None = 80.0
     min_target_speed_mps: float = 3.0  # target_speed=None holds max(speed, this)
     # ((command, m/s), ...): in the "intersection" context the target speed is capped at this
@@ -140,7 +140,7 @@ class PlannerConfig:
     # committed by then. Together with mpc.inside_margin_m on right-hand curves (a slow car
     # otherwise follows the corridors' cut corner over the kerb): right turns on seeds
     # 9000-9019 3 / 1 / 17 / 0 -> 0 / 2 / 18 / 2 (collisions / off-road / successes / timeouts),
-    # on fresh 9995-10014 3 / 4 / 17 / 0 -> 0 / 1 / 20 / 0 (README, Closed loop, session 21)
+    # on fresh 9995-10014 3 / 4 / 17 / 0 -> 0 / 1 / 20 / 0 (docs/experiments/closed_loop.md, session 21)
     approach_speed_caps: tuple = (("turn_right", 4.0),)
     # contexts in which the MPC applies mpc.inside_margin_m (elsewhere its solves ignore it): on a
     # tight synthetic right turn 3 m wide with no context it stopped the car in the turn

@@ -44,7 +44,7 @@ class YieldStopConfig:
     # a waiting car (speed < standstill_mps) goes again after resume_frames calls in a row with the
     # probability below resume_threshold (None: the yield threshold; 1: no hysteresis)
     # (0.35 and 2: with the shipped head on seeds 9000-9019 5 collisions, 49 successes of 60 junction
-    # episodes; no hysteresis 10 / 48, 0.2 and 3 calls 5 / 43; the README's Closed loop)
+    # episodes; no hysteresis 10 / 48, 0.2 and 3 calls 5 / 43; docs/experiments/closed_loop.md, session 15)
     resume_threshold: float | None = 0.35
     resume_frames: int = 2
     standstill_mps: float = 0.5

@@ -278,14 +278,14 @@ def test_a_standing_warm_start_is_relinearised_on_the_centre_line_only_when_it_m
         assert go.info["solver_status"] == "solved" and go.status == "ok"
         assert float(go.states[:, 3].max()) > 7.0 and float(go.controls[0, 0]) > 2.0  # it drives off
     assert seen == {False: "warm", True: "centre_line_standing"}
-    assert MPCConfig().rewarm_when_standing is False  # measured neutral on seeds 9000-9019 (README)
+    assert MPCConfig().rewarm_when_standing is False  # measured neutral on seeds 9000-9019 (docs/experiments/closed_loop.md)
 
 
 def test_approach_speed_caps_cap_the_target_at_a_junction_only():
     box = np.array([[-3.0, -1.75], [40.0, -1.75], [40.0, 1.75], [-3.0, 1.75]])
     cfg = PlannerConfig().with_overrides(['approach_speed_caps=[["go_straight", 4]]'])
     assert cfg.approach_speed_caps == (("go_straight", 4.0),)
-    assert PlannerConfig().approach_speed_caps == (("turn_right", 4.0),)  # measured (README, session 21)
+    assert PlannerConfig().approach_speed_caps == (("turn_right", 4.0),)  # measured (docs/experiments/closed_loop.md, session 21)
     kw = dict(speed=6.0, target_speed=9.0, ego_motion=(0.0, 0.0, 0.0), elapsed_s=0.1)
     p = CorridorPlanner(config=cfg).plan_from_polygons([box], "go_straight", context="intersection", **kw)
     assert p.info["target_speed"] == 4.0 and float(p.states[-1, 3]) < 4.3  # it slows towards the cap

@@ -391,7 +391,7 @@ def test_inside_margin_moves_only_the_inside_bound_of_a_curve():
     assert MPCConfig().inside_margin_m == 0.0  # the MPC alone: off
     from corridor_planner import PlannerConfig
 
-    d = PlannerConfig().mpc  # the planner's: right-hand curves at junctions (README, Closed loop, session 21)
+    d = PlannerConfig().mpc  # the planner's: right-hand curves at junctions (docs/experiments/closed_loop.md, session 21)
     assert (d.inside_margin_m, d.inside_margin_sides) == (0.25, "right")
     assert PlannerConfig().inside_margin_contexts == ("intersection",)
 
