@@ -116,6 +116,16 @@ class MPCConfig:
     # still outside after the braking fallbacks (OSQP): one more solve, cold, planning to stand
     # still (target speed 0), taken when its footprint leaves the corridor less (info["stop_solve"])
     verify_stop_solve: bool = True
+    # a slow car (speed <= verify_creep_mps; 0: off) whose plan leaves the corridor further on
+    # drives on along the plan's path at most at that speed and stops before the first offending
+    # stage (verify_creep_margin_m short of where the plan's centre is at the last stage inside,
+    # braking at verify_creep_decel), instead of braking at once: the car that brakes where it
+    # stands re-plans the same departure at the next call, and a car crawling through a tight
+    # turn alternated between going and braking for the rest of the episode (info["brake_path"]
+    # "creep"; taken only when its own footprint stays inside and it keeps the stop line)
+    verify_creep_mps: float = 0.0
+    verify_creep_decel: float = 1.5
+    verify_creep_margin_m: float = 0.3
     relinearize_on_rollout: bool = True  # linearise around the rollout of the last controls
     trust_a: float = 3.0  # trust region of one SQP step on a (m/s^2); <= 0: none
     trust_delta: float = 0.1  # ... and on delta (rad)
@@ -973,6 +983,44 @@ def brake_along_path(x0: np.ndarray, u_prev: np.ndarray, X: np.ndarray, U: np.nd
                                     float(cfg.wheelbase_m))
 
 
+def creep_along_path(x0: np.ndarray, u_prev: np.ndarray, X: np.ndarray, U: np.ndarray, s_stop: float,
+                     v_max: float, decel: float, cfg: MPCConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Drive along the planned path of (X, U) (ego frame, m, rad, m/s; steering as the plan does at
+    the same distance travelled, as `brake_along_path`) at most at v_max (m/s), and stop once
+    s_stop metres are covered, braking at `decel` (m/s^2 > 0) towards it (so at the horizon's end
+    it can still stop before s_stop at that rate); accelerations within [a_min, a_max], increases
+    jerk-limited from u_prev's. Returns (states (T+1, 4), controls (T, 2))."""
+    T, dt, L = cfg.horizon, cfg.dt, cfg.wheelbase_m
+    X = np.asarray(X, dtype=np.float64)
+    d_plan = np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(X[:, 0]), np.diff(X[:, 1])))])
+    U_delta = np.asarray(U, dtype=np.float64)[:, 1]
+    Xc = np.empty((T + 1, NX))
+    Uc = np.zeros((T, NU))
+    Xc[0] = np.asarray(x0, dtype=np.float64).reshape(NX)
+    Xc[0, 3] = max(0.0, Xc[0, 3])
+    a = float(np.clip(u_prev[0], cfg.a_min, cfg.a_max))
+    d_prev = float(np.clip(u_prev[1], -cfg.delta_max, cfg.delta_max))
+    rate, jerk = float(cfg.delta_rate_max * dt), float(cfg.jerk_max * dt)
+    dist = 0.0
+    for k in range(T):
+        v = float(Xc[k, 3])
+        room = max(0.0, float(s_stop) - dist)
+        v_ok = min(float(v_max), math.sqrt(2.0 * float(decel) * room))
+        a_want = float(np.clip((v_ok - v) / dt, cfg.a_min, cfg.a_max))
+        a = min(a_want, a + jerk)  # jerk-limited up, not down (it is a fallback: braking comes first)
+        if v + a * dt < 0.0:
+            a = -v / dt
+        d_mid = dist + 0.5 * max(0.0, v * dt + 0.5 * a * dt * dt)
+        j = min(max(int(np.searchsorted(d_plan, d_mid, side="right")) - 1, 0), T - 1)
+        dk = min(max(float(U_delta[j]), d_prev - rate), d_prev + rate)
+        Uc[k] = a, dk
+        nx, ny, npsi, nv = kernels.rk4_step(Xc[k, 0], Xc[k, 1], Xc[k, 2], v, a, dk, dt, L)
+        Xc[k + 1] = nx, ny, npsi, max(0.0, nv)
+        dist += math.hypot(nx - Xc[k, 0], ny - Xc[k, 1])
+        d_prev = dk
+    return Xc, Uc
+
+
 def braked_along(x0: np.ndarray, u_prev: np.ndarray, X: np.ndarray, U: np.ndarray, cor: Corridor,
                  cfg: MPCConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """brake_along_path on the path of (X, U) and its footprint depth in `cor`: (states, controls,
@@ -1597,6 +1645,20 @@ class MPC:
             if depth[1:].max() > d_old[1:].max():  # keep the better one
                 st.X, st.Uq, depth = X_old, U_old, d_old
         brake_path = None
+        if depth[1:].max() > tol and not stop.overrun and cfg.verify_creep_mps > 0 \
+                and float(x0[3]) <= cfg.verify_creep_mps:
+            # slow: drive on along the plan's path to just before its first offending stage
+            k1 = 1 + int(np.argmax(depth[1:] > tol))
+            d_plan = np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(st.X[:, 0]), np.diff(st.X[:, 1])))])
+            s_go = float(d_plan[k1 - 1]) - cfg.verify_creep_margin_m
+            if s_go > 0.05:
+                Xc, Uc = creep_along_path(x0, u_prev, st.X, st.Uq, s_go, cfg.verify_creep_mps,
+                                          cfg.verify_creep_decel, cfg)
+                dc = footprint_violation(Xc, cor.polygon, cfg.length_m, cfg.width_m)
+                s_c, _ = cor.project(Xc[-1:, :2])
+                front = float(s_c[0]) + cfg.length_m / 2
+                if dc[1:].max() <= tol and front <= stop.s_front + tol:
+                    st.X, st.Uq, depth, verify_stop, brake_path = Xc, Uc, dc, front, "creep"
         if depth[1:].max() > tol and not stop.overrun and cfg.verify_brake:
             brake_path = "plan"
             Xb, Ub, db = braked_along(x0, u_prev, st.X, st.Uq, cor, cfg)

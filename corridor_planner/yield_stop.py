@@ -14,7 +14,9 @@ ignored. A car that is already in the crossing goes on through rather than braki
 Resuming (`YieldGate`, one per planner): a car that waits at the line starts again only after
 `resume_frames` calls in a row with the probability under `resume_threshold`. One image shows no
 speeds, so the decision flickers while cross traffic passes; a car that starts on one flicker
-creeps over the line and is committed before the next.
+creeps over the line and is committed before the next. Optionally (`go_hold_frames`) a car that
+resumed keeps going for a while unless the head is nearly sure it must wait (`go_hold_abort`): from
+rest it needs a second or more to leave the line, and the head's next flicker would stop it there.
 
 History (`YieldHistory`, one per planner): a head that compares the image with the one
 `history_lag_s` before (perception.yield_head) gets the features of the earlier call closest to
@@ -48,6 +50,13 @@ class YieldStopConfig:
     resume_threshold: float | None = 0.35
     resume_frames: int = 2
     standstill_mps: float = 0.5
+    # a car that resumed keeps going for go_hold_frames calls, or until it is faster than
+    # go_hold_until_mps, unless the probability reaches go_hold_abort (0: off). Without it a car
+    # that starts from a standstill is stopped again by the next call above the threshold before
+    # it has left the line (from rest the MPC reaches ~0.2 m/s in 0.5 s), and never crosses.
+    go_hold_frames: int = 0
+    go_hold_until_mps: float = 3.0
+    go_hold_abort: float = 0.95
     vehicle_length_m: float = EGO_LENGTH
 
     def __post_init__(self):
@@ -55,6 +64,10 @@ class YieldStopConfig:
 
         object.__setattr__(self, "command_thresholds", command_value_pairs(
             self.command_thresholds, "yield_stop.command_thresholds", 0.0, 1.0, "a probability in [0, 1]"))
+        if int(self.go_hold_frames) != self.go_hold_frames or self.go_hold_frames < 0:
+            raise ValueError(f"yield_stop.go_hold_frames must be a whole number of calls >= 0, not {self.go_hold_frames!r}")
+        if not 0.0 <= float(self.go_hold_abort) <= 1.0:
+            raise ValueError(f"yield_stop.go_hold_abort must be a probability in [0, 1], not {self.go_hold_abort!r}")
 
     def threshold_for(self, command: str | None) -> float | None:
         """The threshold set for `command` (command_thresholds, else `threshold`; None: the head's)."""
@@ -89,11 +102,21 @@ class YieldGate:
     def reset(self) -> None:
         self.waiting = False
         self.calm = 0  # calls in a row under the resume threshold while waiting
+        self.going = 0  # calls left of the go hold after a resume
         self.last_stop_m: float | None = None
 
     def step(self, prob: float, stop_m: float, speed: float, threshold: float) -> tuple[float | None, str]:
-        """-> (stop line (front-bumper arc length, m) or None, why: go, yield, committed, hold)."""
+        """-> (stop line (front-bumper arc length, m) or None, why: go, yield, committed, hold,
+        going (a yield overruled by the go hold after a resume))."""
         cfg = self.cfg
+        if self.going > 0:
+            self.going -= 1
+            if float(speed) >= cfg.go_hold_until_mps:
+                self.going = 0
+            elif float(prob) < cfg.go_hold_abort:
+                return None, ("going" if prob > threshold else "go")
+            else:
+                self.going = 0
         line, why = yield_stop_line(prob, stop_m, speed, cfg, threshold)
         if why == "yield":
             self.calm = 0
@@ -108,6 +131,7 @@ class YieldGate:
             self.calm = self.calm + 1 if prob < resume else 0
             if self.calm < max(int(cfg.resume_frames), 1):
                 return max(float(stop_m), 0.0), "hold"
+            self.going = max(int(cfg.go_hold_frames), 0)
         self.waiting, self.calm = False, 0
         return None, why
 

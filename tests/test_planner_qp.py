@@ -231,6 +231,47 @@ def test_too_tight_turn_is_verified_and_braked_inside():
     assert r.states[-1, 3] == pytest.approx(0.0, abs=1e-6)
 
 
+def test_creep_along_path_stops_where_asked_on_the_plan(turn_corridor):
+    from corridor_planner.mpc import creep_along_path
+    from shapely.geometry import LineString, Point
+
+    cfg = MPCConfig()
+    r = MPC(cfg).solve(turn_corridor, 8.0, 8.0)
+    x0 = r.states[0].copy()
+    x0[3] = 0.0
+    Xc, Uc = creep_along_path(x0, np.zeros(2), r.states, r.controls, 2.0, 2.0, 1.5, cfg)
+    d = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(Xc[:, :2], axis=0).T))])
+    assert d[-1] == pytest.approx(2.0, abs=0.1) and Xc[-1, 3] == pytest.approx(0.0, abs=1e-9)
+    assert Xc[:, 3].max() <= 2.0 + 1e-9 and np.all(Uc[:, 0] <= cfg.a_max + 1e-12)
+    line = LineString(r.states[:, :2])
+    assert max(line.distance(Point(p)) for p in Xc[:, :2]) < 0.05  # on the planned path
+    # far enough ahead it keeps its speed cap and can still stop in the room left at 1.5 m/s^2
+    Xf, _ = creep_along_path(x0, np.zeros(2), r.states, r.controls, 30.0, 2.0, 1.5, cfg)
+    df = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(Xf[:, :2], axis=0).T))])
+    assert Xf[-1, 3] == pytest.approx(2.0, abs=1e-6) and 30.0 - df[-1] >= 2.0 ** 2 / (2 * 1.5)
+
+
+def test_a_slow_car_in_a_too_tight_turn_creeps_on_instead_of_standing():
+    """Standing in front of a turn it cannot follow inside the corridor, the MPC's braking
+    fallback keeps the car where it is (and the next call plans the same); with
+    verify_creep_mps it drives on along the plan's path, inside the corridor, at most at that
+    speed, and can stop before the plan's first stage outside."""
+    cor = build_corridor(corridor_polygon(path_poses("left_turn", 40.0, radius_m=4.0, lead_in_m=8.0), 1.3))
+    assert MPCConfig().verify_creep_mps == 0.0  # off by default
+    for v0 in (0.0, 1.0):
+        stay = MPC(MPCConfig()).solve(cor, v0, 8.0)
+        assert stay.info["brake_path"] == "plan" and stay.states[-1, 3] == pytest.approx(0.0, abs=1e-9)
+        assert np.hypot(*(stay.states[-1, :2] - stay.states[0, :2])) < 0.2
+        r = MPC(MPCConfig(verify_creep_mps=2.0)).solve(cor, v0, 8.0)
+        assert r.ok and r.info["brake_path"] == "creep" and r.max_violation_m <= 0.01
+        assert r.states[:, 3].max() <= 2.0 + 1e-9
+        d = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(r.states[:, :2], axis=0).T))])
+        assert d[-1] > 4.0  # on along the path, not braked where it stands
+    # a fast car is not slowed to a creep: above verify_creep_mps it brakes as before
+    fast = MPC(MPCConfig(verify_creep_mps=2.0)).solve(cor, 8.0, 8.0)
+    assert fast.info["brake_path"] != "creep" and fast.states[-1, 3] == pytest.approx(0.0, abs=1e-6)
+
+
 def test_local_projection_matches_the_global_one(turn_corridor):
     rng = np.random.default_rng(0)
     s = rng.uniform(-1.0, turn_corridor.s[-1] + 3.0, 300)

@@ -251,6 +251,40 @@ def test_a_waiting_car_resumes_only_after_calm_calls_in_a_row():
     assert yield_stop_line(0.9, 2.6, 1.5, YieldStopConfig(overshoot_m=1.0), 0.5) == (2.6, "yield")
 
 
+def test_a_resumed_car_keeps_going_through_flickers_unless_the_head_is_sure():
+    from corridor_planner.yield_stop import YieldGate
+
+    assert YieldStopConfig().go_hold_frames == 0  # off by default
+    cfg = YieldStopConfig(resume_threshold=0.35, resume_frames=2, go_hold_frames=3, go_hold_until_mps=3.0,
+                          go_hold_abort=0.95)
+    g = YieldGate(cfg)
+    assert g.step(0.9, 3.0, 0.0, 0.5) == (3.0, "yield")
+    assert g.step(0.2, 3.0, 0.0, 0.5) == (3.0, "hold")
+    assert g.step(0.2, 3.0, 0.0, 0.5) == (None, "go")  # resumed: the hold starts
+    # a flicker above the threshold does not stop it for the next 3 calls
+    assert g.step(0.8, 3.0, 0.2, 0.5) == (None, "going")
+    assert g.step(0.3, 2.8, 0.5, 0.5) == (None, "go")
+    assert g.step(0.8, 2.5, 0.9, 0.5) == (None, "going")
+    # the hold is over: the same flicker stops it again
+    assert g.step(0.8, 2.4, 1.0, 0.5) == (2.4, "yield")
+    # a head that is nearly sure ends the hold at once
+    g.reset()
+    g.step(0.9, 3.0, 0.0, 0.5), g.step(0.2, 3.0, 0.0, 0.5), g.step(0.2, 3.0, 0.0, 0.5)
+    assert g.step(0.97, 3.0, 0.2, 0.5) == (3.0, "yield") and g.going == 0
+    # so does speed: at go_hold_until_mps the usual rules (here: committed) apply again
+    g.reset()
+    g.step(0.9, 3.0, 0.0, 0.5), g.step(0.2, 3.0, 0.0, 0.5), g.step(0.2, 3.0, 0.0, 0.5)
+    assert g.step(0.8, 2.6, 3.5, 0.5) == (None, "committed")
+    # without the hold (the default) the flicker stops the car at once
+    g = YieldGate(YieldStopConfig())
+    g.step(0.9, 3.0, 0.0, 0.5), g.step(0.2, 3.0, 0.0, 0.5), g.step(0.2, 3.0, 0.0, 0.5)
+    assert g.step(0.8, 3.0, 0.2, 0.5) == (3.0, "yield")
+    for bad, match in [(dict(go_hold_frames=-1), "go_hold_frames"), (dict(go_hold_frames=2.5), "go_hold_frames"),
+                       (dict(go_hold_abort=1.5), "go_hold_abort")]:
+        with pytest.raises(ValueError, match=match):
+            YieldStopConfig(**bad)
+
+
 def test_command_thresholds_apply_to_their_command_only(head_run, yield_data):
     from corridor_planner import CorridorPlanner, PlannerConfig
 
