@@ -122,8 +122,10 @@ class MPCConfig:
     # braking at verify_creep_decel), instead of braking at once: the car that brakes where it
     # stands re-plans the same departure at the next call, and a car crawling through a tight
     # turn alternated between going and braking for the rest of the episode (info["brake_path"]
-    # "creep"; taken only when its own footprint stays inside and it keeps the stop line)
-    verify_creep_mps: float = 0.0
+    # "creep"; taken only when its own footprint stays inside and it keeps the stop line). With
+    # it the right turns of seeds 9000-9019 succeed in 20 of 20 (18 without; turn_right 9004
+    # stood mid-turn for 100 steps), ~25 steps sooner (docs/experiments/closed_loop.md, session 23)
+    verify_creep_mps: float = 2.0
     verify_creep_decel: float = 1.5
     verify_creep_margin_m: float = 0.3
     relinearize_on_rollout: bool = True  # linearise around the rollout of the last controls

@@ -50,11 +50,14 @@ class YieldStopConfig:
     resume_threshold: float | None = 0.35
     resume_frames: int = 2
     standstill_mps: float = 0.5
-    # a car that resumed keeps going for go_hold_frames calls, or until it is faster than
-    # go_hold_until_mps, unless the probability reaches go_hold_abort (0: off). Without it a car
-    # that starts from a standstill is stopped again by the next call above the threshold before
-    # it has left the line (from rest the MPC reaches ~0.2 m/s in 0.5 s), and never crosses.
-    go_hold_frames: int = 0
+    # a car that resumed keeps going for go_hold_frames calls (0: off), or until it is faster
+    # than go_hold_until_mps, unless the probability reaches go_hold_abort. Without it a car that
+    # starts from a standstill is stopped again by the next call above the threshold, 0.1-0.5 s
+    # later and still at the line (go_straight 9005 with session 23's head yhP2: it started at
+    # steps 205 and 209 and stood again at 207 and 214, the gap check saying go). 20 calls: on
+    # the 60 junction episodes of seeds 9000-9019, 2 / 2 / 47 / 11 -> 1 / 2 / 49 / 10 (collisions /
+    # off-road / successes / timeouts; docs/experiments/closed_loop.md, session 23)
+    go_hold_frames: int = 20
     go_hold_until_mps: float = 3.0
     go_hold_abort: float = 0.95
     vehicle_length_m: float = EGO_LENGTH

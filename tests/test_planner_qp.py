@@ -257,9 +257,9 @@ def test_a_slow_car_in_a_too_tight_turn_creeps_on_instead_of_standing():
     verify_creep_mps it drives on along the plan's path, inside the corridor, at most at that
     speed, and can stop before the plan's first stage outside."""
     cor = build_corridor(corridor_polygon(path_poses("left_turn", 40.0, radius_m=4.0, lead_in_m=8.0), 1.3))
-    assert MPCConfig().verify_creep_mps == 0.0  # off by default
+    assert MPCConfig().verify_creep_mps == 2.0  # on by default (measured: the README's Closed loop)
     for v0 in (0.0, 1.0):
-        stay = MPC(MPCConfig()).solve(cor, v0, 8.0)
+        stay = MPC(MPCConfig(verify_creep_mps=0.0)).solve(cor, v0, 8.0)
         assert stay.info["brake_path"] == "plan" and stay.states[-1, 3] == pytest.approx(0.0, abs=1e-9)
         assert np.hypot(*(stay.states[-1, :2] - stay.states[0, :2])) < 0.2
         r = MPC(MPCConfig(verify_creep_mps=2.0)).solve(cor, v0, 8.0)

@@ -254,7 +254,7 @@ def test_a_waiting_car_resumes_only_after_calm_calls_in_a_row():
 def test_a_resumed_car_keeps_going_through_flickers_unless_the_head_is_sure():
     from corridor_planner.yield_stop import YieldGate
 
-    assert YieldStopConfig().go_hold_frames == 0  # off by default
+    assert YieldStopConfig().go_hold_frames == 20  # on by default (measured: the README's Closed loop)
     cfg = YieldStopConfig(resume_threshold=0.35, resume_frames=2, go_hold_frames=3, go_hold_until_mps=3.0,
                           go_hold_abort=0.95)
     g = YieldGate(cfg)
@@ -275,8 +275,8 @@ def test_a_resumed_car_keeps_going_through_flickers_unless_the_head_is_sure():
     g.reset()
     g.step(0.9, 3.0, 0.0, 0.5), g.step(0.2, 3.0, 0.0, 0.5), g.step(0.2, 3.0, 0.0, 0.5)
     assert g.step(0.8, 2.6, 3.5, 0.5) == (None, "committed")
-    # without the hold (the default) the flicker stops the car at once
-    g = YieldGate(YieldStopConfig())
+    # without the hold the flicker stops the car at once
+    g = YieldGate(YieldStopConfig(go_hold_frames=0))
     g.step(0.9, 3.0, 0.0, 0.5), g.step(0.2, 3.0, 0.0, 0.5), g.step(0.2, 3.0, 0.0, 0.5)
     assert g.step(0.8, 3.0, 0.2, 0.5) == (3.0, "yield")
     for bad, match in [(dict(go_hold_frames=-1), "go_hold_frames"), (dict(go_hold_frames=2.5), "go_hold_frames"),
