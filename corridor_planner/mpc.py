@@ -969,13 +969,20 @@ def rate_feasible(U: np.ndarray, u_prev: np.ndarray, cfg: MPCConfig) -> np.ndarr
     return np.array(rows, dtype=np.float64).reshape(out.shape)
 
 
+def path_distance(X: np.ndarray) -> np.ndarray:
+    """Cumulative distance travelled along the states X (T+1, >= 2: x, y in m) per stage (T+1,) m,
+    0 at stage 0."""
+    X = np.asarray(X)
+    return np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(X[:, 0]), np.diff(X[:, 1])))])
+
+
 def brake_along_path(x0: np.ndarray, u_prev: np.ndarray, X: np.ndarray, U: np.ndarray, cfg: MPCConfig):
     """Brake as hard as allowed (jerk-limited ramp from u_prev's acceleration to a_min) while
     steering as the planned trajectory (X, U) does at the same distance travelled: for the
     kinematic bicycle the path depends on the steering per distance only, so the car follows the
     planned path and stops on it after its braking distance. Returns (states, controls)."""
     T, dt = cfg.horizon, cfg.dt
-    d_plan = np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(X[:, 0]), np.diff(X[:, 1])))])
+    d_plan = path_distance(X)
     U_delta = np.ascontiguousarray(np.asarray(U, dtype=np.float64)[:, 1])
     a0 = float(np.clip(u_prev[0], cfg.a_min, cfg.a_max))
     d0 = float(np.clip(u_prev[1], -cfg.delta_max, cfg.delta_max))
@@ -994,7 +1001,7 @@ def creep_along_path(x0: np.ndarray, u_prev: np.ndarray, X: np.ndarray, U: np.nd
     jerk-limited from u_prev's. Returns (states (T+1, 4), controls (T, 2))."""
     T, dt, L = cfg.horizon, cfg.dt, cfg.wheelbase_m
     X = np.asarray(X, dtype=np.float64)
-    d_plan = np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(X[:, 0]), np.diff(X[:, 1])))])
+    d_plan = path_distance(X)
     U_delta = np.asarray(U, dtype=np.float64)[:, 1]
     Xc = np.empty((T + 1, NX))
     Uc = np.zeros((T, NU))
@@ -1651,8 +1658,7 @@ class MPC:
                 and float(x0[3]) <= cfg.verify_creep_mps:
             # slow: drive on along the plan's path to just before its first offending stage
             k1 = 1 + int(np.argmax(depth[1:] > tol))
-            d_plan = np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(st.X[:, 0]), np.diff(st.X[:, 1])))])
-            s_go = float(d_plan[k1 - 1]) - cfg.verify_creep_margin_m
+            s_go = float(path_distance(st.X)[k1 - 1]) - cfg.verify_creep_margin_m
             if s_go > 0.05:
                 Xc, Uc = creep_along_path(x0, u_prev, st.X, st.Uq, s_go, cfg.verify_creep_mps,
                                           cfg.verify_creep_decel, cfg)

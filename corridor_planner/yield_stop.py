@@ -134,7 +134,7 @@ class YieldGate:
             self.calm = self.calm + 1 if prob < resume else 0
             if self.calm < max(int(cfg.resume_frames), 1):
                 return max(float(stop_m), 0.0), "hold"
-            self.going = max(int(cfg.go_hold_frames), 0)
+            self.going = int(cfg.go_hold_frames)  # validated >= 0
         self.waiting, self.calm = False, 0
         return None, why
 
