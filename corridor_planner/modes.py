@@ -213,6 +213,11 @@ class ModeSelector:
         self.kept_frames = 0
         return Selection(-1, "fallback_brake", None, scores, reasons, 0)
 
+    def restart_stop_memory(self, length_m: float) -> None:
+        """Forget the remembered stop lines; this frame's is length_m (m, the chosen corridor's
+        usable length as the planner drives it: corridor_planner.departure)."""
+        self.stop_memory = [(0, float(length_m))]
+
     def consensus_length(self, candidates: list[CandidateView], chosen: int) -> float | None:
         """The `stop_quantile` quantile (m) of the usable lengths of the candidates that agree with
         candidate `chosen` on the path (itself included); None when the cap is off. Candidates

@@ -64,6 +64,7 @@ import numpy as np
 from corridor_planner.backproject import (BackprojectConfig, GroundPolygon, backproject_contour,
                                           polygon_exterior, project_polygon_to_contour)
 from corridor_planner.corridor import Corridor, CorridorConfig, build_corridor
+from corridor_planner.departure import DepartureConfig, extend_corridor
 from corridor_planner.ground_memory import GroundMemory, GroundMemoryConfig
 from corridor_planner.modes import (CandidateView, Manoeuvre, ManoeuvreConfig, ModeSelector,
                                     SelectorConfig, capped, classify_manoeuvre)
@@ -97,6 +98,9 @@ class PlannerConfig:
     obstacle_stop: ObstacleStopConfig = field(default_factory=ObstacleStopConfig)
     # at a junction the car waits where the model's yield head says (corridor_planner.yield_stop)
     yield_stop: YieldStopConfig = field(default_factory=YieldStopConfig)
+    # a car that resumed after waiting at the line gets a corridor long enough to clear the
+    # crossing (corridor_planner.departure)
+    departure: DepartureConfig = field(default_factory=DepartureConfig)
     # the blind-zone fill leaves out ground an earlier frame saw outside every corridor
     # (corridor_planner.ground_memory; needs odometry: ego_motion, or the previous plan followed)
     ground_memory: GroundMemoryConfig = field(default_factory=GroundMemoryConfig)
@@ -357,6 +361,8 @@ class CorridorPlanner:
         self.yield_gate = YieldGate(config.yield_stop)
         self.yield_history = YieldHistory()
         self._clock_s: float | None = None  # time of the current plan() call since the first, s
+        self._departure_left_m: float | None = None  # the departure's distance left (m); None: off
+        self._departure_extending = False  # ... and it has not yet reached departure.extend_below_mps
 
     # ---- the model ------------------------------------------------------------------------------
     def _adopt_policy_rig(self):
@@ -482,6 +488,8 @@ class CorridorPlanner:
         self.yield_gate.reset()
         self.yield_history.reset()
         self._clock_s = None
+        self._departure_left_m = None
+        self._departure_extending = False
 
     # ---- validation ---------------------------------------------------------------------------
     def validate_image(self, image) -> np.ndarray:
@@ -537,7 +545,8 @@ class CorridorPlanner:
         # the command to sample and plan for (a lane change already carried out keeps the lane;
         # a turn carried out goes straight on)
         elapsed = self._elapsed(elapsed_s)
-        self._progress, planned = self._command_step(cmd, self._motion(elapsed, ego_motion))
+        motion = self._motion(elapsed, ego_motion)
+        self._progress, planned = self._command_step(cmd, motion)
         self._clock_s = 0.0 if self._clock_s is None else self._clock_s + elapsed
         t1 = time.perf_counter()
         obstacle_mask = None
@@ -554,14 +563,30 @@ class CorridorPlanner:
         sample_ms = _ms(t1)
         self._frame += 1
         decision = None
+        departing = False
         if yld is not None and self.cfg.yield_stop.enabled and context in self.cfg.yield_stop.contexts:
             line, why = self.yield_gate.step(yld[0], yld[1], float(speed),
                                              self.yield_threshold(self.policy, planned))
             decision = {"prob": float(yld[0]), "stop_m": float(yld[1]), "decision": why}
             if line is not None:
                 stop_line_m = line if stop_line_m is None else min(float(stop_line_m), line)
+            dcfg = self.cfg.departure
+            # after a resume, until the car is fast or far enough (corridor_planner.departure)
+            if self.yield_gate.resumed and dcfg.enabled and context in dcfg.contexts and cmd in dcfg.commands:
+                self._departure_left_m = float(dcfg.distance_m)
+                self._departure_extending = True
+            elif self._departure_left_m is not None and motion is not None:
+                self._departure_left_m -= float(math.hypot(motion[0], motion[1]))
+            if self._departure_left_m is not None and (self._departure_left_m <= 0.0 or float(speed) >= dcfg.max_speed_mps
+                                                       or why in ("yield", "hold")):
+                self._departure_left_m = None
+            departing = self._departure_left_m is not None and line is None
+            if departing and float(speed) >= dcfg.extend_below_mps:
+                self._departure_extending = False  # from here on the samples' own lengths
+        else:
+            self._departure_left_m = None
         plan = self._plan_from_contours(contours, cmd, speed, target_speed, elapsed_s, ego_motion, context, planned,
-                                        obstacle_mask, stop_line_m)
+                                        obstacle_mask, stop_line_m, departing)
         plan.info["yield"] = decision
         plan.timings["validate"] = plan.timings.get("validate", 0.0) + (t1 - t0) * 1e3 - load_ms
         plan.timings["model" if self.corridor_source is None else "sample"] = sample_ms
@@ -590,7 +615,7 @@ class CorridorPlanner:
 
     def _plan_from_contours(self, contours, command, speed, target_speed, elapsed_s, ego_motion, context,
                             planned: str | None = None, obstacle_mask: np.ndarray | None = None,
-                            stop_line_m: float | None = None) -> Plan:
+                            stop_line_m: float | None = None, departing: bool = False) -> Plan:
         t0 = time.perf_counter()
         cmd = self.validate_command(command)
         v = self.validate_speed(speed)
@@ -619,7 +644,8 @@ class CorridorPlanner:
                 raise ValueError(f"obstacle_mask must be bool (threshold a probability map first), got dtype {om.dtype}")
             obstacle_mask = om
         plan = self._plan(grounds, list(c), cmd, v, vt, elapsed_s, ego_motion, context, timings, t0,
-                          planned=planned, obstacle_mask=obstacle_mask, stop_line_m=stop_line_m)
+                          planned=planned, obstacle_mask=obstacle_mask, stop_line_m=stop_line_m,
+                          departing=departing)
         if memory is not None:
             t1 = time.perf_counter()
             kinds = [g.blind_zone for g in grounds if g.ok]
@@ -722,10 +748,12 @@ class CorridorPlanner:
 
     def _plan(self, grounds, contours, cmd, v, vt, elapsed_s, ego_motion, context, timings, t0,
               repair_width: bool | None = None, planned: str | None = None,
-              obstacle_mask: np.ndarray | None = None, stop_line_m: float | None = None) -> Plan:
+              obstacle_mask: np.ndarray | None = None, stop_line_m: float | None = None,
+              departing: bool = False) -> Plan:
         """planned: the command plan() already stepped the lane change for (None: step it here);
         obstacle_mask: (H, W) bool (validated) for the obstacle stop line, or None; stop_line_m:
-        the caller's stop line (see plan_from_contours)."""
+        the caller's stop line (see plan_from_contours); departing: the yield gate's go hold after
+        a resume (plan(); the departure extension, corridor_planner.departure)."""
         cfg = self.cfg
         if stop_line_m is not None:
             stop_line_m = _finite(stop_line_m, "stop_line_m", "m")
@@ -823,6 +851,35 @@ class CorridorPlanner:
         t1 = time.perf_counter()
         guess = self.mpc.shifted_guess(motion, elapsed) if (self._last_plan is not None and motion is not None) else None
         cor = sel.corridor
+        kept_stop = None
+        if sel.mode == "fallback_keep" and cor is not None and obstacle_mask is not None and cfg.obstacle_stop.enabled:
+            # the previous corridor, moved into this frame, meets this frame's obstacles too
+            kept_stop = obstacle_stop_lengths([cor], obstacle_mask, self.rig, cfg.obstacle_stop, context)[0]
+            if kept_stop is not None and kept_stop < cor.usable_length:
+                cor = capped(cor, kept_stop)
+        departure = None
+        if departing and cor is not None and sel.index >= 0 and obstacle_mask is not None:
+            dcfg = cfg.departure
+            own = cands[sel.index]
+            want = dcfg.reach_m(v_plan)
+            stop0 = own.features.get("obstacle_stop_m")
+            base, reach = own.corridor, None
+            if base is None:
+                pass
+            elif not self._departure_extending:
+                reach = float(base.usable_length)  # moving: the chosen sample's own length
+            elif base.usable_length >= want:
+                reach = want
+            elif stop0 is None or stop0 >= want:  # an obstacle on the sample: no extension
+                ext = extend_corridor(base, want, dcfg)
+                if ext is not None:
+                    stop = obstacle_stop_lengths([ext], obstacle_mask, self.rig, cfg.obstacle_stop, context)[0]
+                    base, reach = ext, min(float(ext.usable_length), want, math.inf if stop is None else stop)
+            if reach is not None and reach > cor.usable_length:
+                cor, departure = capped(base, reach), reach
+                # the stop memory restarts from here: the waiting frames' stop lines are the
+                # waiting, not an obstacle
+                self.selector.restart_stop_memory(reach)
         crossing = None
         if cor is not None and moving and context in cfg.obstacle_tracks.contexts:
             # after the selection, so that it also holds for a kept corridor: the car yields on
@@ -868,8 +925,8 @@ class CorridorPlanner:
                           "sqp_iterations": res.sqp_iterations, "solve_ms": res.solve_ms,
                           "max_slack_m": res.max_slack_m, "kept_frames": sel.kept_frames,
                           "stop_cap_m": sel.stop_cap_m, "own_length_m": sel.own_length_m,
-                          "obstacle_stop_m": cands[sel.index].features.get("obstacle_stop_m") if sel.index >= 0 else None,
-                          "crossing_stop_m": crossing, "external_stop_m": stop_line_m,
+                          "obstacle_stop_m": cands[sel.index].features.get("obstacle_stop_m") if sel.index >= 0 else kept_stop,
+                          "crossing_stop_m": crossing, "external_stop_m": stop_line_m, "departure_m": departure,
                           "moving_obstacles": None if moving is None else len(moving),
                           "target_speed": target, "backend": res.backend, "command_planned": cmd,
                           "lane_change_lateral_m": None if st is None or not st[0].startswith("change_lane") else

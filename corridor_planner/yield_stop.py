@@ -106,12 +106,14 @@ class YieldGate:
         self.waiting = False
         self.calm = 0  # calls in a row under the resume threshold while waiting
         self.going = 0  # calls left of the go hold after a resume
+        self.resumed = False  # the last call resumed a waiting car
         self.last_stop_m: float | None = None
 
     def step(self, prob: float, stop_m: float, speed: float, threshold: float) -> tuple[float | None, str]:
         """-> (stop line (front-bumper arc length, m) or None, why: go, yield, committed, hold,
         going (a yield overruled by the go hold after a resume))."""
         cfg = self.cfg
+        self.resumed = False
         if self.going > 0:
             self.going -= 1
             if float(speed) >= cfg.go_hold_until_mps:
@@ -135,6 +137,7 @@ class YieldGate:
             if self.calm < max(int(cfg.resume_frames), 1):
                 return max(float(stop_m), 0.0), "hold"
             self.going = int(cfg.go_hold_frames)  # validated >= 0
+            self.resumed = True
         self.waiting, self.calm = False, 0
         return None, why
 

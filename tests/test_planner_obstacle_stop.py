@@ -99,3 +99,21 @@ def test_the_planner_can_override_the_heads_threshold(rig):
     assert CorridorPlanner(rig).obstacle_threshold(head) == 0.5
     cfg = CorridorPlanner(rig).cfg.with_overrides(["obstacle_stop.threshold=0.3"])
     assert CorridorPlanner(rig, config=cfg).obstacle_threshold(head) == 0.3
+
+
+def test_a_kept_corridor_stops_before_an_obstacle_of_the_current_frame(rig):
+    """No candidate fits (the previous corridor is kept, moved into this frame): the obstacles of
+    this frame's mask still end it, as they end every candidate."""
+    pl = CorridorPlanner(rig)
+    first = pl.plan_from_contours(straight_contours(rig), "follow_lane", speed=5.0)
+    assert first.selection == "selected" and first.info["obstacle_stop_m"] is None
+    bad = np.full((6, 50, 2), np.nan, np.float32)  # no candidate at all this frame
+    kept = pl.plan_from_contours(bad, "follow_lane", speed=5.0, obstacle_mask=box_mask(rig, 16.0, 0.0))
+    assert kept.selection == "fallback_keep"
+    assert 9.0 <= kept.info["obstacle_stop_m"] <= 12.5  # rear bumper at 13.5 m
+    assert float(np.max(kept.states[:, 0])) + 2.5 <= 13.5
+    again = CorridorPlanner(rig)
+    again.plan_from_contours(straight_contours(rig), "follow_lane", speed=5.0)
+    free = again.plan_from_contours(bad, "follow_lane", speed=5.0)
+    assert free.selection == "fallback_keep" and free.info["obstacle_stop_m"] is None
+    assert float(np.max(free.states[:, 0])) + 2.5 > 13.5

@@ -1,0 +1,107 @@
+"""The departure extension: a car that starts again after waiting at a junction gets a corridor
+long enough to clear the crossing briskly.
+
+The labels are the ego's own footprints over the next 4 s (perception.labels), so a car standing
+at a junction's line sees corridors of the expert that waited there: its own footprint and a metre
+or two more (5-6.5 m of usable length on go_straight 10039, all six samples). When the yield gate
+lets the car go, the MPC must still stop the front bumper before those lines, and the car crawls
+across the crossing: 0 -> 3 m/s in 2.5 s against the expert's 0 -> 8 m/s in 3 s, long enough for
+a crossing car to reach it (docs/experiments/closed_loop.md, session 24). The samples grow as the
+car moves (10-21 m at 3 m/s), but the first seconds are spent in the crossing.
+
+The expert's gap check, whose decisions the yield head learned, lets the car go only when it
+clears the crossing accelerating at 3 m/s^2 towards its cruise speed (closed_loop.expert,
+`go_acceleration`); a car that crosses at half that speed is not safe in the gap the head found.
+So after the yield gate resumes a waiting car (corridor_planner.yield_stop), until the car is
+`max_speed_mps` fast or has driven `distance_m`, the chosen corridor is continued straight along
+its far end's heading, as wide as its last usable section (at least the car + 2 `clearance_m`),
+until its usable length is `min_length_m + lookahead_s x speed`. The extension replaces the
+samples' consensus cap and stop memory (at a standstill they show the waiting, not an obstacle),
+never the direct checks: the obstacle stop line is applied to the extended corridor with the same
+obstacle mask, and the caller's and the yield head's stop lines still bind (a new yield ends the
+departure). Without an obstacle mask nothing is extended.
+
+Frames and units: ego frame (ISO 8855: x forward, y left), metres, m/s.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import shapely
+from shapely.geometry import Polygon
+
+from corridor_planner.corridor import Corridor, build_corridor
+
+__all__ = ["DepartureConfig", "extend_corridor"]
+
+
+@dataclass(frozen=True)
+class DepartureConfig:
+    enabled: bool = True
+    contexts: tuple[str, ...] = ("intersection",)  # planner contexts in which it applies
+    # ... for these commands: on turn_left, 60 junction episodes of seeds 9000-9019 turned 3
+    # timeouts into 2 collisions (the yield head's go for oncoming traffic is wrong more often,
+    # and the slow car had not yet reached the other's path); go_straight 17 -> 20 and turn_right
+    # 20 -> 20 successes, no collision (docs/experiments/closed_loop.md, session 24)
+    commands: tuple[str, ...] = ("go_straight", "turn_right")
+    # the usable length (front-bumper arc length) the extension reaches: min_length_m +
+    # lookahead_s x the ego's speed
+    min_length_m: float = 12.0
+    lookahead_s: float = 2.0
+    # until the car first reaches this speed the corridor is extended; from then on (a moving
+    # car's samples are evidence again, also when it slows down later) it is the chosen sample's
+    # own usable length, without the consensus cap and the stop memory
+    extend_below_mps: float = 3.0
+    max_speed_mps: float = 8.0  # only while the ego is slower than this ...
+    distance_m: float = 30.0  # ... and has driven less than this since it resumed
+    clearance_m: float = 0.3  # the extension is at least the car's width + this each side
+    overlap_m: float = 1.0  # the extension starts this far before the corridor's usable end
+
+    def __post_init__(self):
+        from perception.commands import COMMANDS
+
+        object.__setattr__(self, "commands", tuple(self.commands))
+        unknown = [c for c in self.commands if c not in COMMANDS]
+        if unknown:
+            raise ValueError(f"departure.commands: unknown command(s) {unknown}; known: {list(COMMANDS)}")
+        if not self.min_length_m > 0:
+            raise ValueError(f"departure.min_length_m must be > 0 m, not {self.min_length_m!r}")
+        if self.clearance_m < 0 or self.overlap_m < 0 or self.lookahead_s < 0 or self.distance_m < 0:
+            raise ValueError("departure.clearance_m, overlap_m, lookahead_s and distance_m must be >= 0")
+
+    def reach_m(self, speed: float) -> float:
+        """The usable length (m) the extension reaches at the ego's speed (m/s)."""
+        return self.min_length_m + self.lookahead_s * max(float(speed), 0.0)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def extend_corridor(cor: Corridor, length_m: float, cfg: DepartureConfig = DepartureConfig()) -> Corridor | None:
+    """The corridor continued straight from its usable end until its usable length is at least
+    length_m (front-bumper arc length, m), rebuilt with its own CorridorConfig; None when the
+    corridor is not ok, is already that long, or the extended one is no longer (a polygon the
+    union breaks). cor: ego frame, m. The extension is a rectangle along the heading at the usable
+    end, centred where that section is, as wide as it (at least vehicle width + 2 clearance_m),
+    from overlap_m before the end to length_m + 1 m (the rebuilt centre line is smoothed)."""
+    if cor is None or not cor.ok or len(cor.s) < 2 or cor.usable_length >= length_m:
+        return None
+    s_end = float(min(cor.usable_length, cor.s[-1]))
+    q = cor.interp(np.array([max(s_end - cfg.overlap_m, 0.0)]))
+    c, h = q["centre"][0], float(q["heading"][0])
+    lo, hi = float(q["lo"][0]), float(q["hi"][0])
+    half = max(0.5 * (hi - lo), 0.5 * cor.config.vehicle_width_m + cfg.clearance_m)
+    mid = c + 0.5 * (hi + lo) * np.array([-np.sin(h), np.cos(h)])
+    t = np.array([np.cos(h), np.sin(h)])
+    n = np.array([-np.sin(h), np.cos(h)])
+    reach = float(length_m) + 1.0 - (s_end - cfg.overlap_m)
+    a, b = mid, mid + reach * t
+    rect = Polygon([a - half * n, b - half * n, b + half * n, a + half * n])
+    merged = shapely.union(cor.polygon, rect)
+    if merged.geom_type != "Polygon":
+        return None
+    out = build_corridor(merged, cor.config)
+    if not out.ok or out.usable_length <= cor.usable_length:
+        return None
+    return out
