@@ -15,7 +15,9 @@ clears the crossing accelerating at 3 m/s^2 towards its cruise speed (closed_loo
 So after the yield gate resumes a waiting car (corridor_planner.yield_stop), until the car is
 `max_speed_mps` fast or has driven `distance_m`, the chosen corridor is continued straight along
 its far end's heading, as wide as its last usable section (at least the car + 2 `clearance_m`),
-until its usable length is `min_length_m + lookahead_s x speed`. The extension replaces the
+until its usable length is `min_length_m + lookahead_s x speed`, while the car has not yet reached
+`extend_below_mps`; after that, for `own_length_commands` (go_straight), the chosen sample's own
+usable length, and for the other commands the departure ends. The departure replaces the
 samples' consensus cap and stop memory (at a standstill they show the waiting, not an obstacle),
 never the direct checks: the obstacle stop line is applied to the extended corridor with the same
 obstacle mask, and the caller's and the yield head's stop lines still bind (a new yield ends the
@@ -50,9 +52,15 @@ class DepartureConfig:
     min_length_m: float = 12.0
     lookahead_s: float = 2.0
     # until the car first reaches this speed the corridor is extended; from then on (a moving
-    # car's samples are evidence again, also when it slows down later) it is the chosen sample's
-    # own usable length, without the consensus cap and the stop memory
+    # car's samples are evidence again, also when it slows down later) the departure ends, or,
+    # for own_length_commands, it goes on with the chosen sample's own usable length instead of
+    # the consensus cap and the stop memory. go_straight crosses two streams: without that phase
+    # the car crawled on at ~3 m/s behind the caps and was hit in 3 of 20 (seeds 9000-9019; 0 with
+    # it). turn_right only joins the near lane: the phase changed none of its 20 there, and on
+    # traffic 0.75 (turn_right 10056) it drove 2 m further towards a car in the exit lane and hit
+    # it (docs/experiments/closed_loop.md, session 24)
     extend_below_mps: float = 3.0
+    own_length_commands: tuple[str, ...] = ("go_straight",)
     max_speed_mps: float = 8.0  # only while the ego is slower than this ...
     distance_m: float = 30.0  # ... and has driven less than this since it resumed
     clearance_m: float = 0.3  # the extension is at least the car's width + this each side
@@ -62,9 +70,10 @@ class DepartureConfig:
         from perception.commands import COMMANDS
 
         object.__setattr__(self, "commands", tuple(self.commands))
-        unknown = [c for c in self.commands if c not in COMMANDS]
+        object.__setattr__(self, "own_length_commands", tuple(self.own_length_commands))
+        unknown = [c for c in self.commands + self.own_length_commands if c not in COMMANDS]
         if unknown:
-            raise ValueError(f"departure.commands: unknown command(s) {unknown}; known: {list(COMMANDS)}")
+            raise ValueError(f"departure.commands / own_length_commands: unknown command(s) {unknown}; known: {list(COMMANDS)}")
         if not self.min_length_m > 0:
             raise ValueError(f"departure.min_length_m must be > 0 m, not {self.min_length_m!r}")
         if self.clearance_m < 0 or self.overlap_m < 0 or self.lookahead_s < 0 or self.distance_m < 0:

@@ -582,7 +582,9 @@ class CorridorPlanner:
                 self._departure_left_m = None
             departing = self._departure_left_m is not None and line is None
             if departing and float(speed) >= dcfg.extend_below_mps:
-                self._departure_extending = False  # from here on the samples' own lengths
+                self._departure_extending = False  # from here on the samples' own lengths ...
+                if cmd not in dcfg.own_length_commands:  # ... or the usual caps
+                    self._departure_left_m, departing = None, False
         else:
             self._departure_left_m = None
         plan = self._plan_from_contours(contours, cmd, speed, target_speed, elapsed_s, ego_motion, context, planned,

@@ -107,6 +107,11 @@ def test_no_departure_without_a_wait_or_once_moving(rig):
     assert ps[4].info["stop_cap_m"] < own - 3.0 and own < 17.0
     # slower again after it was fast (mid-junction): no extension, the samples' own length
     assert [p.info["departure_m"] for p in ps[2:]] == [12.0, 17.0, pytest.approx(own), pytest.approx(own), None]
+    # for the other commands the departure ends at extend_below_mps: the usual caps from there on
+    assert cfg.own_length_commands == ("go_straight",)
+    ps = _drive(rig, PlannerConfig(), [0.9, 0.1, 0.1, 0.1, 0.1, 0.1], free,
+                speeds=[0.0, 0.0, 0.0, 2.5, 4.0, 2.0], cont=mixed, command="turn_right")
+    assert [p.info["departure_m"] for p in ps[2:]] == [12.0, 17.0, None, None]
     # ... and ends once the car has driven distance_m since it resumed (odometry)
     short = PlannerConfig().with_overrides(["departure.distance_m=1.5"])
     ps = _drive(rig, short, [0.9, 0.1, 0.1, 0.1, 0.1], free, motions=[(0.0, 0.0, 0.0)] * 3 + [(1.0, 0.0, 0.0)] * 2)
@@ -126,5 +131,6 @@ def test_departure_applies_to_its_commands_only(rig):
     assert _drive(rig, PlannerConfig(), probs, free, command="turn_left")[2].info["departure_m"] is None
     on = PlannerConfig().with_overrides(['departure.commands=["turn_left"]'])
     assert _drive(rig, on, probs, free, command="turn_left")[2].info["departure_m"] == 12.0
-    with pytest.raises(ValueError, match="unknown command"):
-        DepartureConfig(commands=("reverse",))
+    for bad in (dict(commands=("reverse",)), dict(own_length_commands=("reverse",))):
+        with pytest.raises(ValueError, match="unknown command"):
+            DepartureConfig(**bad)
