@@ -32,6 +32,14 @@ yield_stop`). `Plan.info["yield"]` says what it decided ({prob, stop_m, decision
 compares the image with an earlier one (`history_lag_s`) gets the features of the call that long
 before (`yield_history`, a YieldHistory on the calls' `elapsed_s`; cleared by reset()).
 
+Departure (`corridor_planner.departure`): after the yield gate resumes a waiting car (go_straight,
+turn_right), the chosen corridor is extended straight ahead until the car first reaches 3 m/s (a
+standing car's samples are the waiting expert's, a few metres long), and on go_straight the
+chosen sample's own length replaces the consensus cap and stop memory up to 8 m/s or 30 m; the
+obstacle mask's and the external stop lines still bind (`PlannerConfig.departure`,
+`Plan.info["departure_m"]`). A kept corridor (no candidate fits) also ends at the current obstacle
+mask's stop line.
+
 Two options, off by default (measured worse in closed loop; docs/experiments/closed_loop.md): `PlannerConfig.
 ground_memory` (corridor_planner.ground_memory: the blind-zone fill leaves out ground an earlier
 frame saw outside every corridor; `Plan.info["blind_zone"]`) and `PlannerConfig.obstacle_tracks`
