@@ -35,7 +35,7 @@ from shapely.geometry import Polygon
 
 from corridor_planner.corridor import Corridor, build_corridor
 
-__all__ = ["DepartureConfig", "extend_corridor"]
+__all__ = ["Departure", "DepartureConfig", "extend_corridor"]
 
 
 @dataclass(frozen=True)
@@ -87,6 +87,41 @@ class DepartureConfig:
         return asdict(self)
 
 
+class Departure:
+    """The departure's progress across planning calls (one per planner, reset with it)."""
+
+    def __init__(self, cfg: DepartureConfig):
+        self.cfg = cfg
+        self.reset()
+
+    def reset(self) -> None:
+        self.left_m: float | None = None  # distance left (m); None: no departure
+        self.extending = False  # it has not yet reached extend_below_mps
+
+    def step(self, resumed: bool, command: str, context: str | None, speed: float,
+             moved_m: float | None, why: str, stop_line: bool) -> str | None:
+        """One call: resumed (the yield gate resumed a waiting car at this call), the command
+        given, the planner context, the ego's speed (m/s), the distance moved since the last call
+        (m; None: unknown), the yield gate's decision and whether a stop line binds this call ->
+        "extend", "own_length" or None (no departure this call)."""
+        cfg = self.cfg
+        if resumed and cfg.enabled and context in cfg.contexts and command in cfg.commands:
+            self.left_m, self.extending = float(cfg.distance_m), True
+        elif self.left_m is not None and moved_m is not None:
+            self.left_m -= float(moved_m)
+        if self.left_m is not None and (self.left_m <= 0.0 or float(speed) >= cfg.max_speed_mps
+                                        or why in ("yield", "hold")):
+            self.left_m = None
+        if self.left_m is None or stop_line:
+            return None
+        if float(speed) >= cfg.extend_below_mps:
+            self.extending = False  # from here on the samples' own lengths ...
+            if command not in cfg.own_length_commands:  # ... or the usual caps
+                self.left_m = None
+                return None
+        return "extend" if self.extending else "own_length"
+
+
 def extend_corridor(cor: Corridor, length_m: float, cfg: DepartureConfig = DepartureConfig()) -> Corridor | None:
     """The corridor continued straight from its usable end until its usable length is at least
     length_m (front-bumper arc length, m), rebuilt with its own CorridorConfig; None when the
@@ -101,9 +136,9 @@ def extend_corridor(cor: Corridor, length_m: float, cfg: DepartureConfig = Depar
     c, h = q["centre"][0], float(q["heading"][0])
     lo, hi = float(q["lo"][0]), float(q["hi"][0])
     half = max(0.5 * (hi - lo), 0.5 * cor.config.vehicle_width_m + cfg.clearance_m)
-    mid = c + 0.5 * (hi + lo) * np.array([-np.sin(h), np.cos(h)])
     t = np.array([np.cos(h), np.sin(h)])
     n = np.array([-np.sin(h), np.cos(h)])
+    mid = c + 0.5 * (hi + lo) * n
     reach = float(length_m) + 1.0 - (s_end - cfg.overlap_m)
     a, b = mid, mid + reach * t
     rect = Polygon([a - half * n, b - half * n, b + half * n, a + half * n])

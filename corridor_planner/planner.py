@@ -72,7 +72,7 @@ import numpy as np
 from corridor_planner.backproject import (BackprojectConfig, GroundPolygon, backproject_contour,
                                           polygon_exterior, project_polygon_to_contour)
 from corridor_planner.corridor import Corridor, CorridorConfig, build_corridor
-from corridor_planner.departure import DepartureConfig, extend_corridor
+from corridor_planner.departure import Departure, DepartureConfig, extend_corridor
 from corridor_planner.ground_memory import GroundMemory, GroundMemoryConfig
 from corridor_planner.modes import (CandidateView, Manoeuvre, ManoeuvreConfig, ModeSelector,
                                     SelectorConfig, capped, classify_manoeuvre)
@@ -369,8 +369,7 @@ class CorridorPlanner:
         self.yield_gate = YieldGate(config.yield_stop)
         self.yield_history = YieldHistory()
         self._clock_s: float | None = None  # time of the current plan() call since the first, s
-        self._departure_left_m: float | None = None  # the departure's distance left (m); None: off
-        self._departure_extending = False  # ... and it has not yet reached departure.extend_below_mps
+        self.departure = Departure(config.departure)
 
     # ---- the model ------------------------------------------------------------------------------
     def _adopt_policy_rig(self):
@@ -496,8 +495,7 @@ class CorridorPlanner:
         self.yield_gate.reset()
         self.yield_history.reset()
         self._clock_s = None
-        self._departure_left_m = None
-        self._departure_extending = False
+        self.departure.reset()
 
     # ---- validation ---------------------------------------------------------------------------
     def validate_image(self, image) -> np.ndarray:
@@ -571,30 +569,19 @@ class CorridorPlanner:
         sample_ms = _ms(t1)
         self._frame += 1
         decision = None
-        departing = False
+        departing = None
         if yld is not None and self.cfg.yield_stop.enabled and context in self.cfg.yield_stop.contexts:
             line, why = self.yield_gate.step(yld[0], yld[1], float(speed),
                                              self.yield_threshold(self.policy, planned))
             decision = {"prob": float(yld[0]), "stop_m": float(yld[1]), "decision": why}
             if line is not None:
                 stop_line_m = line if stop_line_m is None else min(float(stop_line_m), line)
-            dcfg = self.cfg.departure
             # after a resume, until the car is fast or far enough (corridor_planner.departure)
-            if self.yield_gate.resumed and dcfg.enabled and context in dcfg.contexts and cmd in dcfg.commands:
-                self._departure_left_m = float(dcfg.distance_m)
-                self._departure_extending = True
-            elif self._departure_left_m is not None and motion is not None:
-                self._departure_left_m -= float(math.hypot(motion[0], motion[1]))
-            if self._departure_left_m is not None and (self._departure_left_m <= 0.0 or float(speed) >= dcfg.max_speed_mps
-                                                       or why in ("yield", "hold")):
-                self._departure_left_m = None
-            departing = self._departure_left_m is not None and line is None
-            if departing and float(speed) >= dcfg.extend_below_mps:
-                self._departure_extending = False  # from here on the samples' own lengths ...
-                if cmd not in dcfg.own_length_commands:  # ... or the usual caps
-                    self._departure_left_m, departing = None, False
+            departing = self.departure.step(self.yield_gate.resumed, cmd, context, float(speed),
+                                            None if motion is None else math.hypot(motion[0], motion[1]),
+                                            why, line is not None)
         else:
-            self._departure_left_m = None
+            self.departure.reset()
         plan = self._plan_from_contours(contours, cmd, speed, target_speed, elapsed_s, ego_motion, context, planned,
                                         obstacle_mask, stop_line_m, departing)
         plan.info["yield"] = decision
@@ -625,7 +612,7 @@ class CorridorPlanner:
 
     def _plan_from_contours(self, contours, command, speed, target_speed, elapsed_s, ego_motion, context,
                             planned: str | None = None, obstacle_mask: np.ndarray | None = None,
-                            stop_line_m: float | None = None, departing: bool = False) -> Plan:
+                            stop_line_m: float | None = None, departing: str | None = None) -> Plan:
         t0 = time.perf_counter()
         cmd = self.validate_command(command)
         v = self.validate_speed(speed)
@@ -759,11 +746,11 @@ class CorridorPlanner:
     def _plan(self, grounds, contours, cmd, v, vt, elapsed_s, ego_motion, context, timings, t0,
               repair_width: bool | None = None, planned: str | None = None,
               obstacle_mask: np.ndarray | None = None, stop_line_m: float | None = None,
-              departing: bool = False) -> Plan:
+              departing: str | None = None) -> Plan:
         """planned: the command plan() already stepped the lane change for (None: step it here);
         obstacle_mask: (H, W) bool (validated) for the obstacle stop line, or None; stop_line_m:
-        the caller's stop line (see plan_from_contours); departing: the yield gate's go hold after
-        a resume (plan(); the departure extension, corridor_planner.departure)."""
+        the caller's stop line (see plan_from_contours); departing: this call's departure phase,
+        "extend", "own_length" or None (plan(); corridor_planner.departure.Departure)."""
         cfg = self.cfg
         if stop_line_m is not None:
             stop_line_m = _finite(stop_line_m, "stop_line_m", "m")
@@ -876,7 +863,7 @@ class CorridorPlanner:
             base, reach = own.corridor, None
             if base is None:
                 pass
-            elif not self._departure_extending:
+            elif departing == "own_length":
                 reach = float(base.usable_length)  # moving: the chosen sample's own length
             elif base.usable_length >= want:
                 reach = want
