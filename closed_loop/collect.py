@@ -2,6 +2,8 @@
 
     python -m closed_loop.collect --out DIR --episodes N --seed S [--workers W] [--commands ...]
                                   [--traffic X] [--randomize-appearance] [--lane-change-delay LO HI]
+                                  [--stop-at-line SHARE] [--line-hold LO HI] [--stationary-stride K]
+                                  [--conflict-window S] [--yield-label-crossing-speed V] [--history-lag STEPS]
 
 Episode i (0-based) drives the i-th command of a repeating schedule (lane changes, whose episodes
 are short, three times per cycle; `CollectConfig.command_weights`) with seed `S + i`, in the
@@ -10,6 +12,11 @@ written to DIR/ep_{i:06d}.npz (format: perception.data) atomically. Episodes in 
 crashed are dropped from the labels and recorded in DIR/dropped/ep_{i:06d}.json (counted in the
 manifest). A rerun on the same DIR resumes: finished episodes are skipped, and the manifest is
 rebuilt from the files, so more episodes can be added with a larger N.
+
+Yield-head data: `--stop-at-line SHARE --line-hold LO HI` make the expert wait at junction lines on
+purpose (a share of the episodes stops at the line even when free; an ego standing at the line waits
+U(LO, HI) s longer once free; CollectConfig.stop_at_line_fraction, line_hold_s), so that the logged
+gap-check decisions at a standstill include "go"; `--stationary-stride 1` logs every standing step.
 """
 from __future__ import annotations
 
@@ -72,8 +79,23 @@ class CollectConfig:
     # younger): what a yield head that sees the cross traffic move trains on
     # (perception.yield_head, YieldHeadConfig.history_lag_s). 0: none
     history_lag_steps: int = 0
+    # Waits at the junction line on purpose (yield-head data; off by default): a share
+    # `stop_at_line_fraction` of the junction episodes stops at the line even with a free gap, and
+    # every junction episode whose ego stands at the line waits there U(line_hold_s) s longer once
+    # the gap check lets it go (ExpertConfig.stop_at_line / line_hold_s; drawn from the episode
+    # seed). The expert only waits when it stood at the line, so its labels' yield decisions say
+    # "go" while it stands: without this nearly every standing frame is a wait, and a head learns
+    # "standing -> wait" (docs/experiments/closed_loop.md, sessions 15-23)
+    stop_at_line_fraction: float = 0.0
+    line_hold_s: tuple[float, float] = (0.0, 0.0)
 
     def __post_init__(self) -> None:
+        f = self.stop_at_line_fraction
+        if not (isinstance(f, (int, float)) and 0.0 <= f <= 1.0):
+            raise ValueError(f"stop_at_line_fraction must be a share in [0, 1], got {f!r}")
+        lo, hi = (float(v) for v in self.line_hold_s)
+        if not (0.0 <= lo <= hi and math.isfinite(hi)):
+            raise ValueError(f"line_hold_s must be 0 <= lo <= hi (s), got {self.line_hold_s!r}")
         v = self.yield_label_crossing_speed_mps
         if v is not None and not (v > 0.0 and math.isfinite(v)):
             raise ValueError(f"yield_label_crossing_speed_mps must be a finite speed > 0 m/s or None, got {v!r}")
@@ -96,6 +118,17 @@ def lane_change_delay(cfg: CollectConfig, seed: int, command: str) -> float:
     if not 0.0 <= lo <= hi:
         raise ValueError(f"lane_change_delay_s must be 0 <= lo <= hi, got {cfg.lane_change_delay_s}")
     return float(np.random.default_rng([int(seed), 0x1C]).uniform(lo, hi))
+
+
+def line_wait(cfg: CollectConfig, seed: int, command: str) -> tuple[bool, float]:
+    """The episode's (stop_at_line, line_hold_s [s]) for its expert (ExpertConfig): (False, 0)
+    outside the junction commands; drawn from the episode seed with its own generator."""
+    if command not in ("turn_left", "turn_right", "go_straight"):
+        return False, 0.0
+    rng = np.random.default_rng([int(seed), 0x57])
+    stop = bool(rng.uniform() < float(cfg.stop_at_line_fraction))
+    lo, hi = (float(v) for v in cfg.line_hold_s)
+    return stop, float(rng.uniform(lo, hi))
 
 
 def command_schedule(cfg: CollectConfig) -> list[str]:
@@ -124,7 +157,9 @@ def run_episode(index: int, cfg: CollectConfig, out_dir: str) -> dict:
     cam = FrontCamera(cam_cfg)
     cam.reset(u.road, seed)
     delay = lane_change_delay(cfg, seed, command)
-    expert = Expert(env, command, sc, ExpertConfig(lane_change_delay_s=delay))
+    stop_at_line, hold = line_wait(cfg, seed, command)
+    expert = Expert(env, command, sc, ExpertConfig(lane_change_delay_s=delay, stop_at_line=stop_at_line,
+                                                   line_hold_s=hold))
     mon = EpisodeMonitor.start(env, sc, command)
     stride = int(cfg.frame_stride.get(command, 1))
     dt = sc.dt
@@ -171,7 +206,8 @@ def run_episode(index: int, cfg: CollectConfig, out_dir: str) -> dict:
     summary = {"index": index, "seed": seed, "command": command, "scenario": sc.name,
                "scenario_class": sc.scenario_class, "steps": step, "success": bool(status.success),
                "timeout": bool(status.timeout), "crashed": crashed_logged, "crashed_after_log": crashed_after,
-               "lane_change_delay_s": delay, "seconds": time.perf_counter() - t0}
+               "lane_change_delay_s": delay, "stop_at_line": stop_at_line, "line_hold_s": hold,
+               "seconds": time.perf_counter() - t0}
     name = f"ep_{index:06d}"
     if crashed_logged:
         summary["dropped"] = "expert_collision"
@@ -519,18 +555,28 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--lane-change-delay", type=float, nargs=2, metavar=("LO", "HI"),
                     default=CollectConfig.lane_change_delay_s,
                     help="lane-change episodes keep their lane for U(LO, HI) s first (default %(default)s)")
+    ap.add_argument("--stop-at-line", type=float, default=0.0, metavar="SHARE",
+                    help="this share of junction episodes stops at the line even with a free gap (default 0)")
+    ap.add_argument("--line-hold", type=float, nargs=2, metavar=("LO", "HI"), default=CollectConfig.line_hold_s,
+                    help="an ego standing at a junction's line waits U(LO, HI) s more once its gap is free "
+                         "(yield-head data; default %(default)s)")
+    ap.add_argument("--stationary-stride", type=int, default=CollectConfig.stationary_stride,
+                    help="log every k-th of the steps the ego stands still (default %(default)s)")
     add_label_arguments(ap)
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
     if args.conflict_window < 0:
         ap.error("--conflict-window must be >= 0")
+    if args.stationary_stride < 1:
+        ap.error("--stationary-stride must be >= 1")
     try:
         cfg = CollectConfig(seed=args.seed, commands=parse_commands(args.commands), traffic=args.traffic,
                             randomize_appearance=args.randomize_appearance,
                             lane_change_delay_s=tuple(args.lane_change_delay),
                             label=LabelConfig(conflict_window_s=args.conflict_window),
                             yield_label_crossing_speed_mps=args.yield_label_crossing_speed,
-                            history_lag_steps=args.history_lag)
+                            history_lag_steps=args.history_lag, stationary_stride=args.stationary_stride,
+                            stop_at_line_fraction=args.stop_at_line, line_hold_s=tuple(args.line_hold))
         m = collect(args.out, args.episodes, cfg, workers=args.workers, progress=not args.quiet)
     except ValueError as e:
         print(f"collect: error: {e}", file=sys.stderr)

@@ -102,6 +102,15 @@ class ExpertConfig:
     zone_clearance: float = 1.0  # the ego centre stops this far before an unsafe zone [m]
     box_blocked_speed: float = 2.0  # a leader slower than this along the path may block the box [m/s]
     box_clearance: float = 3.0  # room needed behind such a leader beyond the box [m]
+    # Waiting at the line on purpose (data collection; both off when driving): with `stop_at_line`
+    # the ego stops at the line even when its gap check lets it go (a stop sign), and once it stands
+    # at the line it stays until its gap check has let it go for `line_hold_s` in all. The gap
+    # check's own decision is unchanged, so the logged yield labels (FrameDecisions) say "go" while
+    # it stands: a yield head then sees standing frames of both kinds, not only waits.
+    stop_at_line: bool = False
+    line_hold_s: float = 0.0  # [s]
+    line_stand_mps: float = 0.5  # standing: slower than this [m/s] ...
+    line_stand_within_m: float = 1.5  # ... at most this far before its stopping point at the line [m]
     # Emergency
     emergency_horizon: float = 1.5  # [s]
     escape_acceleration: float = 3.0  # tried when braking does not avoid a predicted collision [m/s^2]
@@ -333,6 +342,8 @@ class Expert:
             if not 0 <= self.target_lane_id < len(self.road.network.graph[a][b]):
                 raise ValueError(f"{self.command}: no lane {self.target_lane_id} beside lane {ego.lane_index}")
         self.committed = False
+        self.stood_at_line = False  # has stood at the junction's line (ExpertConfig.stop_at_line)
+        self.line_hold_left_s = float(self.cfg.line_hold_s)  # free standing time still to wait [s]
         self.state = "init"
         self._steer_lane = None  # the lane `steering` follows (see there)
         self.stop_m: float | None = None
@@ -699,11 +710,20 @@ class Expert:
             if slow_leader_gap < stop.length - s_e + inner_len + g.LENGTH + c.box_clearance:
                 zone = min(zone, stop.length - s_e - g.LENGTH / 2 + c.zone_clearance)  # front at the line
                 self.debug["box_blocked_by"] = (self._last_leader, round(slow_leader_gap, 1))
-        if not math.isfinite(zone):
-            self.state = "go"
-            return math.inf
-        d_zone = zone - c.zone_clearance  # centre stopping point before the zone
         d_line = stop.length - g.LENGTH / 2 - c.stop_line_offset - s_e
+        if not math.isfinite(zone):
+            if not self._line_hold(d_line):
+                self.state = "go"
+                return math.inf
+            # waiting at the line on purpose: stop there, unless it is too late to (a standing car
+            # a hair past its stopping point is not "too late")
+            d_hold = max(d_line, 0.0)
+            if g.speed ** 2 > 2 * c.max_stop_decel * d_hold + c.line_stand_mps ** 2:
+                self.committed, self.state = True, "committed"
+                return math.inf
+            self.state, self.stop_m = "yield", float(d_hold)
+            return self._stop_at(d_hold)
+        d_zone = zone - c.zone_clearance  # centre stopping point before the zone
         d_stop = min(max(d_line, 0.0), d_zone)  # crept past the stopping point: hold there
         if g.speed ** 2 > 2 * c.max_stop_decel * max(d_zone, 0.0):
             self.committed = True  # cannot stop before the conflict any more
@@ -712,6 +732,20 @@ class Expert:
         self.state = "yield"
         self.stop_m = float(d_stop)
         return self._stop_at(d_stop)
+
+    def _line_hold(self, d_line: float) -> bool:
+        """Whether the ego waits at the line although its gap check lets it go (ExpertConfig
+        `stop_at_line`, `line_hold_s`). d_line: the ego centre's distance to its stopping point at
+        the line [m, along the route]. Called once per act() in which the gap check says go."""
+        c = self.cfg
+        standing = self.ego.speed < c.line_stand_mps and d_line <= c.line_stand_within_m
+        self.stood_at_line |= standing
+        if c.stop_at_line and not self.stood_at_line:
+            return True
+        if standing and self.line_hold_left_s > 1e-9:
+            self.line_hold_left_s -= float(self.scenario.dt)
+            return True
+        return False
 
     def _stop_at(self, d: float) -> float:
         """Acceleration that brings the ego to a standstill ``d`` m ahead: tracks the

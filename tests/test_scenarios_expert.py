@@ -193,3 +193,46 @@ def test_the_expert_keeps_the_lane_centre_through_the_turns(command):
     new = _max_lane_offset_in_turn(command, 1, feedforward=True)
     assert old > 0.45, old
     assert new < 0.3, new
+
+
+def test_stop_at_line_and_line_hold_stand_at_a_free_junction_then_go():
+    """ExpertConfig.stop_at_line / line_hold_s (yield-head data): with no traffic the gap check says
+    go throughout, yet the expert stops its front bumper at the line, stands there for line_hold_s,
+    then completes the turn. Without them it never stands."""
+    from closed_loop.collect import CollectConfig, FrameDecisions, line_wait
+    from closed_loop.expert import ExpertConfig
+
+    def drive(cfg):
+        sc = scenario_for_command("go_straight")
+        env = make_env(sc, "go_straight", 3, traffic=0.0)
+        ex = Expert(env, "go_straight", sc, cfg)
+        dec = FrameDecisions.start(env, "go_straight", sc)
+        mon = EpisodeMonitor.start(env, sc, "go_straight")
+        speeds = []
+        for _ in range(250):
+            a = ex.act()
+            dec.record(env, ex)
+            speeds.append(env.unwrapped.vehicle.speed)
+            env.step(a)
+            if mon.status(env).done:
+                break
+        return np.array(speeds), np.array([r[2] for r in dec.rows]), mon.status(env), ex
+
+    v0, y0, st0, _ = drive(ExpertConfig())
+    v1, y1, st1, ex = drive(ExpertConfig(stop_at_line=True, line_hold_s=2.0))
+    assert st0.success and st1.success and ex.stood_at_line
+    assert (v0 < 0.5).sum() == 0
+    standing = v1 < 0.5
+    # it stands 2 s (20 policy steps at 10 Hz), give or take the steps of braking to a halt
+    assert 20 <= standing.sum() <= 30
+    assert np.isnan(y1).all() and np.isnan(y0).all()  # the gap check never says wait
+    # drawn per episode from the seed, only for junction commands
+    cfg = CollectConfig(stop_at_line_fraction=0.5, line_hold_s=(0.0, 3.0))
+    draws = [line_wait(cfg, s, "turn_left") for s in range(400)]
+    assert 0.4 < np.mean([d[0] for d in draws]) < 0.6
+    assert 0.0 <= min(d[1] for d in draws) and max(d[1] for d in draws) <= 3.0
+    assert line_wait(cfg, 7, "follow_lane") == (False, 0.0) and line_wait(cfg, 7, "turn_left") == draws[7]
+    with pytest.raises(ValueError, match="stop_at_line_fraction"):
+        CollectConfig(stop_at_line_fraction=1.5)
+    with pytest.raises(ValueError, match="line_hold_s"):
+        CollectConfig(line_hold_s=(2.0, 1.0))
