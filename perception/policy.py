@@ -29,6 +29,7 @@ Image features are computed once per image and shared by all samples and steps.
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -75,10 +76,25 @@ def obstacle_fields(mask: np.ndarray) -> np.ndarray:
 class ContourDiffPolicy:
     def __init__(self, model: ContourDiff, scheduler_config: SchedulerConfig, rig: CameraRig | None = None,
                  templates: torch.Tensor | None = None, sampling: SamplingConfig = SamplingConfig(),
-                 meta: dict | None = None, obstacle_head=None, yield_head=None):
+                 meta: dict | None = None, obstacle_head=None, yield_head=None, standing_yield_head=None,
+                 standing_below_mps: float | None = None):
         self.model = model.eval()
         self.obstacle_head = None if obstacle_head is None else obstacle_head.eval()
         self.yield_head = None if yield_head is None else yield_head.eval()
+        # the yield decision while the ego is slower than standing_below_mps (perception.yield_head,
+        # --as-standing-head); the main head decides otherwise
+        self.standing_yield_head = None if standing_yield_head is None else standing_yield_head.eval()
+        self.standing_below_mps = standing_below_mps
+        if self.standing_yield_head is not None:
+            if self.yield_head is None:
+                raise ValueError("a standing yield head needs the main yield head beside it")
+            if not (standing_below_mps is not None and math.isfinite(standing_below_mps) and standing_below_mps > 0):
+                raise ValueError(f"a standing yield head needs below_mps > 0 m/s, got {standing_below_mps!r}")
+            lags = {h.config.history_lag_s for h in (self.yield_head, self.standing_yield_head)} - {None}
+            if len(lags) > 1:
+                raise ValueError(f"the yield heads compare with images of different ages: {sorted(lags)} s")
+            if self.standing_yield_head.config.input != self.yield_head.config.input:
+                raise ValueError("the standing yield head must read what the main yield head reads")
         self._net = fuse_batchnorm(self.model)  # what predict() runs: BNs folded into the convs
         self.scheduler_config = scheduler_config
         self.ddpm = DDPMScheduler(scheduler_config)
@@ -102,13 +118,16 @@ class ContourDiffPolicy:
         samp = sampling or SamplingConfig(**config.get("sampling", {}))
         from perception.obstacles import head_from_tensors
 
+        from perception.yield_head import STANDING_PREFIX
         from perception.yield_head import head_from_tensors as yield_head_from_tensors
 
         c8 = model.encoder.out_channels[0]
         head = head_from_tensors(extra, config, c8)
         yhead = yield_head_from_tensors(extra, config, c8)
+        shead = yield_head_from_tensors(extra, config, c8, "yield_head_standing", STANDING_PREFIX)
+        below = None if shead is None else float(config["yield_head_standing"]["below_mps"])
         return cls(model, SchedulerConfig(**config["scheduler"]), rig, extra.get("templates"), samp, config, head,
-                   yhead)
+                   yhead, shead, below)
 
     @property
     def has_obstacle_head(self) -> bool:
@@ -120,8 +139,14 @@ class ContourDiffPolicy:
 
     @property
     def yield_history_lag_s(self) -> float | None:
-        """s: how long before the image the yield head's earlier image is (None: one image, or no head)."""
-        return None if self.yield_head is None else self.yield_head.config.history_lag_s
+        """s: how long before the image the yield heads' earlier image is (None: one image, or no head):
+        the main head's, else the standing head's (both with history: the same, checked at load)."""
+        if self.yield_head is None:
+            return None
+        lag = self.yield_head.config.history_lag_s
+        if lag is None and self.standing_yield_head is not None:
+            lag = self.standing_yield_head.config.history_lag_s
+        return lag
 
     @property
     def yield_on_pixels(self) -> bool:
@@ -148,7 +173,21 @@ class ContourDiffPolicy:
             raise ValueError(f"yield speed must be finite (m/s), got {speed!r}")
         if x_prev is not None and self.yield_history_lag_s is None:
             x_prev = None  # a one-image head: the earlier input is not used
-        lg, stop = self.yield_head(x, self._commands(command, B), sp, x_prev)
+        cmd = self._commands(command, B)
+
+        def run(head, rows=slice(None)):
+            prev = None
+            if head.config.history_lag_s is not None and x_prev is not None:
+                prev = x_prev[rows]
+            return head(x[rows], cmd[rows], sp[rows], prev)
+
+        lg, stop = run(self.yield_head)
+        if self.standing_yield_head is not None:
+            standing = sp < float(self.standing_below_mps)
+            if standing.any():
+                lg_s, stop_s = run(self.standing_yield_head, standing)
+                lg, stop = lg.clone(), stop.clone()
+                lg[standing], stop[standing] = lg_s.to(lg.dtype), stop_s.to(stop.dtype)
         return torch.sigmoid(lg).float().numpy(), stop.float().numpy()
 
     @torch.inference_mode()

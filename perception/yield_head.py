@@ -33,6 +33,17 @@ config and validation figures under config.json["yield_head"], and `ContourDiffP
 when present. Only frames of the junction commands in intersection scenes train it.
 
     python -m perception.yield_head --checkpoint CKPT --data DIR [DIR ...] --out RUN [--iters N]
+                                    [--history] [--as-standing-head] ...
+
+A standing head (`--as-standing-head`, session 25): the trained head is stored beside the
+checkpoint's own yield head instead of replacing it (extra tensors `yield_head_standing.*`,
+config.json["yield_head_standing"], with `below_mps`), and `ContourDiffPolicy` takes the yield
+decision from it while the ego is slower than `below_mps` (YieldTrainConfig.standing_mps), from the
+main head otherwise. Waiting at the line is where one image fails (the cross traffic's motion is
+not in it) and where the data's labels were nearly all "wait" until `collect --stop-at-line
+--line-hold`; a head with history trained on such data decides the standstill better, while the
+main head, trained over several DAgger-style rounds, keeps the moving decisions (closed loop,
+session 25).
 
 RUN/ gets metrics.csv (validation figures during training), state.safetensors + state.json
 (resume after a kill: rerun the same command) and checkpoint/ (CKPT's files plus the head).
@@ -56,6 +67,7 @@ from tqdm import tqdm
 from perception.commands import COMMANDS, command_id
 
 PREFIX = "yield_head."
+STANDING_PREFIX = "yield_head_standing."  # a standing head's tensors (config.json["yield_head_standing"])
 JUNCTION_COMMANDS = ("turn_left", "turn_right", "go_straight")
 INPUTS = ("features", "pixels")
 
@@ -181,14 +193,17 @@ class YieldHead(nn.Module):
         return o[:, 0], F.softplus(o[:, 1]) * cfg.stop_scale_m
 
 
-def head_from_tensors(extra: dict[str, torch.Tensor], config: dict, in_channels: int) -> YieldHead | None:
-    """The head stored in a checkpoint (extra tensors `yield_head.*`, config["yield_head"]), or None."""
-    if "yield_head" not in config:
+def head_from_tensors(extra: dict[str, torch.Tensor], config: dict, in_channels: int, key: str = "yield_head",
+                      prefix: str = PREFIX) -> YieldHead | None:
+    """The head stored in a checkpoint (extra tensors `prefix*`, config[key]; by default the yield
+    head, `yield_head.*` and config["yield_head"]; a standing head: "yield_head_standing",
+    STANDING_PREFIX), or None."""
+    if key not in config:
         return None
-    head = YieldHead(in_channels, YieldHeadConfig.from_dict(config["yield_head"]["config"]))
-    sd = {k[len(PREFIX):]: v for k, v in extra.items() if k.startswith(PREFIX)}
+    head = YieldHead(in_channels, YieldHeadConfig.from_dict(config[key]["config"]))
+    sd = {k[len(prefix):]: v for k, v in extra.items() if k.startswith(prefix)}
     if not sd:
-        raise ValueError("config.json names a yield head but the weights file has no yield_head.* tensors")
+        raise ValueError(f"config.json names a {key} but the weights file has no {prefix}* tensors")
     head.load_state_dict(sd)
     return head.eval()
 
@@ -257,6 +272,10 @@ class YieldTrainConfig:
     # start from the source checkpoint's own yield head (fine-tune; its config is kept) instead of
     # a fresh one
     finetune: bool = False
+    # store the head as the checkpoint's standing head (STANDING_PREFIX, config["yield_head_standing"]
+    # with below_mps = standing_mps) beside its own yield head, which stays and must exist: the
+    # policy decides from it while the ego is slower than standing_mps
+    as_standing_head: bool = False
     head: YieldHeadConfig = field(default_factory=YieldHeadConfig)
 
     def to_dict(self) -> dict:
@@ -427,6 +446,17 @@ def train_yield_head(checkpoint: str | None, data_dirs, out: str, cfg: YieldTrai
         raise ValueError(f"yield head commands must be junction commands ({', '.join(JUNCTION_COMMANDS)}), "
                          f"got {list(cfg.commands)}")
     H, W = policy.image_hw
+    if cfg.as_standing_head:
+        if policy.yield_head is None:
+            raise ValueError(f"--as-standing-head: {src} has no yield head to keep for the moving ego")
+        if cfg.finetune:
+            raise ValueError("--as-standing-head trains a new head; it cannot --finetune")
+        main_lag = policy.yield_head.config.history_lag_s
+        if main_lag is not None and cfg.history:
+            raise ValueError("--as-standing-head with --history: the checkpoint's own yield head already has history")
+        if cfg.head.input != policy.yield_head.config.input:
+            raise ValueError(f"--as-standing-head: the head must read what the checkpoint's yield head reads "
+                             f"({policy.yield_head.config.input!r})")
     if cfg.finetune:
         if policy.yield_head is None:
             raise ValueError(f"--finetune: {src} has no yield head to start from")
@@ -519,7 +549,12 @@ def train_yield_head(checkpoint: str | None, data_dirs, out: str, cfg: YieldTrai
     record = {"config": hcfg.to_dict(), "train": cfg.to_dict(), "data": dirs, "frames_train": int(n),
               "frames_val": int(len(data["val"]["x"])), "positives_train": pos, "val": last,
               "source_checkpoint": str(src)}
-    save_checkpoint_with_head(src, run / "checkpoint", PREFIX, "yield_head", head.state_dict(), record)
+    if cfg.as_standing_head:
+        record["below_mps"] = float(cfg.standing_mps)
+        save_checkpoint_with_head(src, run / "checkpoint", STANDING_PREFIX, "yield_head_standing",
+                                  head.state_dict(), record)
+    else:
+        save_checkpoint_with_head(src, run / "checkpoint", PREFIX, "yield_head", head.state_dict(), record)
     return record
 
 
@@ -549,12 +584,20 @@ def main(argv: list[str] | None = None) -> int:
                     help="what the head reads: the encoder's stride-8 features, or the image's pixels through a "
                          "CNN of its own (finer: far cars are a few pixels)")
     ap.add_argument("--weight-decay", type=float, default=YieldTrainConfig.weight_decay)
+    ap.add_argument("--as-standing-head", action="store_true",
+                    help="store the head beside the checkpoint's own yield head, as the one that decides while "
+                         "the ego stands (slower than --standing-mps)")
+    ap.add_argument("--standing-mps", type=float, default=YieldTrainConfig.standing_mps,
+                    help="standing: slower than this (m/s; --standing-balance and --as-standing-head)")
     ap.add_argument("--no-progress", action="store_true")
     a = ap.parse_args(argv)
+    if not (a.standing_mps > 0 and math.isfinite(a.standing_mps)):
+        ap.error("--standing-mps must be a speed > 0 m/s")
     cfg = YieldTrainConfig(iters=a.iters, batch=a.batch, lr=a.lr, seed=a.seed, threads=a.threads,
                            weight_decay=a.weight_decay,
                            history=a.history, standing_balance=a.standing_balance,
                            command_balance=a.command_balance, commands=tuple(a.commands), finetune=a.finetune,
+                           as_standing_head=a.as_standing_head, standing_mps=a.standing_mps,
                            head=YieldHeadConfig(use_speed=not a.no_speed, input=a.input))
     res = train_yield_head(a.checkpoint, a.data, a.out, cfg, progress=not a.no_progress)
     print(json.dumps(res["val"]))

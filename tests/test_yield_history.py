@@ -219,3 +219,53 @@ def test_a_head_on_pixels_checks_its_config_and_input():
     # no earlier image: the difference channels are zero, as with the image given as its own history
     a, _ = head(img, torch.tensor([0, 1]), torch.tensor([0.0, 3.0]))
     torch.testing.assert_close(a, lg)
+
+
+def test_a_standing_head_decides_while_the_ego_stands_and_the_main_head_otherwise(motion_runs, tmp_path):
+    """--as-standing-head: the head trains as usual and is stored beside the checkpoint's own yield
+    head (kept bit for bit); the policy takes the standing head's decision below its below_mps and
+    the main head's above, and the planner gives the standing head the call lag before."""
+    from corridor_planner import CorridorPlanner
+    from perception.checkpoint import load_checkpoint
+    from perception.policy import DEFAULT_CHECKPOINT
+
+    d, ck_plain, runs = motion_runs
+    cfg = YieldTrainConfig(iters=200, batch=32, lr=3e-3, val_interval=100, ckpt_interval=100, val_every_nth_episode=3,
+                           history=True, as_standing_head=True, standing_mps=0.5)
+    torch.manual_seed(0)
+    res = train_yield_head(str(DEFAULT_CHECKPOINT), [str(d)], str(tmp_path / "run"), cfg, progress=False)
+    assert res["below_mps"] == 0.5 and res["config"]["history_lag_s"] == pytest.approx(0.3)
+    _, c0, e0 = load_checkpoint(DEFAULT_CHECKPOINT)
+    _, c1, e1 = load_checkpoint(tmp_path / "run" / "checkpoint")
+    assert c1["yield_head"] == c0["yield_head"] and "yield_head_standing" in c1
+    for k, v in e0.items():
+        if k.startswith("yield_head."):
+            assert torch.equal(e1[k], v), k
+    assert any(k.startswith("yield_head_standing.") for k in e1)
+
+    pol = ContourDiffPolicy.from_checkpoint(tmp_path / "run" / "checkpoint")
+    main = ContourDiffPolicy.from_checkpoint(DEFAULT_CHECKPOINT)
+    alone = ContourDiffPolicy.from_checkpoint(runs["two"][0] / "checkpoint")  # the same training, as the only head
+    assert pol.yield_history_lag_s == pytest.approx(0.3) and pol.standing_below_mps == 0.5
+    z = np.load(d / "ep_000002.npz")
+    img, prev = z["image"][:6], z["prev_image"][:6]
+    speed = np.array([0.0, 0.3, 0.49, 0.5, 3.0, 8.0])
+    p, s = pol.predict_yield(img, "turn_left", speed, history=prev)
+    p_s, s_s = alone.predict_yield(img, "turn_left", speed, history=prev)
+    p_m, s_m = main.predict_yield(img, "turn_left", speed)
+    standing = speed < 0.5
+    np.testing.assert_allclose(p[standing], p_s[standing], atol=1e-5)
+    np.testing.assert_allclose(s[standing], s_s[standing], atol=1e-4)
+    np.testing.assert_allclose(p[~standing], p_m[~standing], atol=1e-6)
+    np.testing.assert_allclose(s[~standing], s_m[~standing], atol=1e-5)
+    assert ((p[standing] > 0.5) == np.isfinite(z["yield_stop_m"][:6][standing])).all()  # it sees the motion
+
+    cp = CorridorPlanner(policy=pol)
+    imgs = np.load(d / "ep_000003.npz")["image"][:6]
+    for i in range(6):
+        plan = cp.plan(imgs[i], "turn_left", speed=0.0, elapsed_s=0.1, context="intersection")
+        want, _ = alone.predict_yield(imgs[i], "turn_left", 0.0, history=imgs[max(i - 3, 0)])
+        assert plan.info["yield"]["prob"] == pytest.approx(float(want[0]), abs=1e-5), i
+
+    with pytest.raises(ValueError, match="no yield head to keep"):
+        train_yield_head(str(ck_plain), [str(d)], str(tmp_path / "run2"), cfg, progress=False)
