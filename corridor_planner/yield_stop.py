@@ -30,7 +30,7 @@ from dataclasses import asdict, dataclass
 
 from perception.labels import EGO_LENGTH
 
-__all__ = ["YieldGate", "YieldHistory", "YieldStopConfig", "yield_stop_line"]
+__all__ = ["YieldGate", "YieldHistory", "YieldStopConfig", "standing_head_decides", "yield_stop_line"]
 
 
 @dataclass(frozen=True)
@@ -60,6 +60,14 @@ class YieldStopConfig:
     go_hold_frames: int = 20
     go_hold_until_mps: float = 3.0
     go_hold_abort: float = 0.95
+    # the resume threshold when a standing head (perception.yield_head --as-standing-head) decides
+    # at the standstill, instead of resume_threshold (None: resume_threshold). Its probabilities are
+    # sharper than the one-image head's: on 36 held-out expert episodes with waits at the line
+    # (collect --stop-at-line 0.5 --line-hold 0 3), under 0.5 it lets go on 47 % of the standing
+    # frames the gap check lets go and on 9 % of those it holds, where the one-image head under 0.35
+    # does on 38 % and 28 %. Tuning seeds 9000-9019: 0.35 -> 0 / 1 / 47 / 13, 0.5 -> 0 / 1 / 52 / 8
+    # (docs/experiments/closed_loop.md, session 25)
+    standing_resume_threshold: float | None = 0.5
     vehicle_length_m: float = EGO_LENGTH
 
     def __post_init__(self):
@@ -94,6 +102,14 @@ def yield_stop_line(prob: float, stop_m: float, speed: float, cfg: YieldStopConf
     return max(float(stop_m), 0.0), "yield"
 
 
+def standing_head_decides(policy, speed: float) -> bool:
+    """Whether `policy`'s yield decision at `speed` (m/s) comes from its standing yield head
+    (perception.yield_head --as-standing-head: below the head's `below_mps`)."""
+    if getattr(policy, "standing_yield_head", None) is None:
+        return False
+    return float(speed) < float(policy.standing_below_mps)
+
+
 class YieldGate:
     """yield_stop_line with the resume hysteresis (see the module docstring); one per planner,
     reset with it."""
@@ -109,9 +125,11 @@ class YieldGate:
         self.resumed = False  # the last call resumed a waiting car
         self.last_stop_m: float | None = None
 
-    def step(self, prob: float, stop_m: float, speed: float, threshold: float) -> tuple[float | None, str]:
+    def step(self, prob: float, stop_m: float, speed: float, threshold: float,
+             standing_head: bool = False) -> tuple[float | None, str]:
         """-> (stop line (front-bumper arc length, m) or None, why: go, yield, committed, hold,
-        going (a yield overruled by the go hold after a resume))."""
+        going (a yield overruled by the go hold after a resume)). standing_head: the probability
+        comes from a standing head (its own resume threshold, `standing_resume_threshold`)."""
         cfg = self.cfg
         self.resumed = False
         if self.going > 0:
@@ -133,6 +151,8 @@ class YieldGate:
             return None, why
         if self.waiting and float(speed) < cfg.standstill_mps:
             resume = threshold if cfg.resume_threshold is None else float(cfg.resume_threshold)
+            if standing_head and cfg.standing_resume_threshold is not None:
+                resume = float(cfg.standing_resume_threshold)
             self.calm = self.calm + 1 if prob < resume else 0
             if self.calm < max(int(cfg.resume_frames), 1):
                 return max(float(stop_m), 0.0), "hold"

@@ -251,6 +251,20 @@ def test_a_waiting_car_resumes_only_after_calm_calls_in_a_row():
     assert yield_stop_line(0.9, 2.6, 1.5, YieldStopConfig(overshoot_m=1.0), 0.5) == (2.6, "yield")
 
 
+def test_a_standing_head_resumes_under_its_own_threshold():
+    """YieldGate.step(standing_head=True): the standing head's resume threshold
+    (standing_resume_threshold, 0.5) replaces resume_threshold (0.35); None keeps resume_threshold."""
+    from corridor_planner.yield_stop import YieldGate
+
+    assert YieldStopConfig().standing_resume_threshold == 0.5
+    for standing_head, cfg, want in [(False, YieldStopConfig(), "hold"), (True, YieldStopConfig(), "go"),
+                                     (True, YieldStopConfig(standing_resume_threshold=None), "hold")]:
+        g = YieldGate(cfg)
+        assert g.step(0.9, 3.0, 0.0, 0.6, standing_head) == (3.0, "yield")
+        assert g.step(0.45, 3.0, 0.0, 0.6, standing_head) == (3.0, "hold")
+        assert g.step(0.45, 3.0, 0.0, 0.6, standing_head)[1] == want, (standing_head, cfg)
+
+
 def test_a_resumed_car_keeps_going_through_flickers_unless_the_head_is_sure():
     from corridor_planner.yield_stop import YieldGate
 
