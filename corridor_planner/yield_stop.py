@@ -18,6 +18,10 @@ creeps over the line and is committed before the next. Optionally (`go_hold_fram
 resumed keeps going for a while unless the head is nearly sure it must wait (`go_hold_abort`): from
 rest it needs a second or more to leave the line, and the head's next flicker would stop it there.
 
+A checkpoint with a standing yield head (perception.yield_head --as-standing-head) decides at a
+standstill from that head, whose probabilities are sharper: the gate then resumes under
+`standing_resume_threshold` instead (`standing_head_decides`; the caller says which head decided).
+
 History (`YieldHistory`, one per planner): a head that compares the image with the one
 `history_lag_s` before (perception.yield_head) gets the features of the earlier call closest to
 that age; the planner keeps them, so no image is encoded twice.

@@ -20,7 +20,9 @@ Sampling variants (paper §III-C, §IV):
   `yield_speed=SPEED` also returns (probability (B,), stop distance (B,) m, the image features);
   `predict_yield` only the first two. A head with `history_lag_s` also compares the image with
   the one that long before: pass that image's features (the third element an earlier call
-  returned) as `yield_history`, or its image to `predict_yield(..., history=)`;
+  returned) as `yield_history`, or its image to `predict_yield(..., history=)`. A checkpoint with
+  a standing yield head as well (`yield_head_standing`, perception.yield_head --as-standing-head)
+  decides from it where SPEED < its `below_mps` and from the yield head elsewhere;
 - noise templates: `templates=True` starts each sample from its command's template contour
   (perception.templates: the mean of K canonical training labels), `templates=[commands...]` sample j from the template of
   commands[j % len]; forward-noised to t0 with fresh noise per sample, then denoised from t0.
