@@ -10,13 +10,17 @@ SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 
 def shipped_checkpoint_without(out: Path, key: str) -> Path:
     """A copy of the shipped ContourDiff checkpoint at `out` without the head stored under
-    config.json[key] and the extra tensors `key.*` (the training tests of the heads start from it)."""
+    config.json[key] and the extra tensors `key.*` (the training tests of the heads start from it);
+    without the yield head, without the standing yield head too."""
     from perception.checkpoint import load_checkpoint, save_checkpoint
     from perception.policy import DEFAULT_CHECKPOINT
 
     w, cfg, extra = load_checkpoint(DEFAULT_CHECKPOINT)
-    cfg.pop(key, None)
-    save_checkpoint(out, w, cfg, {k: v for k, v in extra.items() if not k.startswith(key + ".")})
+    # a standing yield head needs the yield head beside it: without the one, neither
+    keys = [key] + (["yield_head_standing"] if key == "yield_head" else [])
+    for k in keys:
+        cfg.pop(k, None)
+    save_checkpoint(out, w, cfg, {k: v for k, v in extra.items() if not any(k.startswith(x + ".") for x in keys)})
     return out
 
 

@@ -270,6 +270,6 @@ def test_a_standing_head_decides_while_the_ego_stands_and_the_main_head_otherwis
     from corridor_planner.yield_stop import standing_head_decides
 
     assert standing_head_decides(pol, 0.2) and not standing_head_decides(pol, 0.5)
-    assert not standing_head_decides(main, 0.0) and not standing_head_decides(None, 0.0)
+    assert not standing_head_decides(alone, 0.0) and not standing_head_decides(None, 0.0)
     with pytest.raises(ValueError, match="no yield head to keep"):
         train_yield_head(str(ck_plain), [str(d)], str(tmp_path / "run2"), cfg, progress=False)
