@@ -123,7 +123,9 @@ def lane_change_delay(cfg: CollectConfig, seed: int, command: str) -> float:
 def line_wait(cfg: CollectConfig, seed: int, command: str) -> tuple[bool, float]:
     """The episode's (stop_at_line, line_hold_s [s]) for its expert (ExpertConfig): (False, 0)
     outside the junction commands; drawn from the episode seed with its own generator."""
-    if command not in ("turn_left", "turn_right", "go_straight"):
+    from closed_loop.scenarios import INTERSECTION_DESTINATIONS  # the commands with a junction route
+
+    if command not in INTERSECTION_DESTINATIONS:
         return False, 0.0
     rng = np.random.default_rng([int(seed), 0x57])
     stop = bool(rng.uniform() < float(cfg.stop_at_line_fraction))

@@ -41,7 +41,7 @@ import numpy as np
 from closed_loop.frames import vehicle_world_pose
 from closed_loop.oracle import CorridorOracle, OracleConfig
 from closed_loop.scenarios import get_scenario
-from corridor_planner.yield_stop import YieldHistory, standing_head_decides
+from corridor_planner.yield_stop import YieldHistory
 from perception.commands import command_name
 from perception.geometry import world_to_ego, wrap_angle
 
@@ -402,7 +402,7 @@ class ContourDiffPlanner(_MPCPlanner):
         if want_y:
             p, st, f8 = r[-1]
             # the third field: the standing yield head decided (its own resume threshold)
-            yld = (float(p[0]), float(st[0]), standing_head_decides(self.policy, speed))
+            yld = (float(p[0]), float(st[0]), self.policy.standing_head_decides(speed))
             if lag is not None:
                 self.yield_history.push(now, f8, lag)
         return r[0][0], mask, yld

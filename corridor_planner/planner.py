@@ -80,7 +80,7 @@ from corridor_planner.mpc import MPC, MPCConfig, MPCResult, footprint_violation,
 from corridor_planner.obstacle_stop import ObstacleStopConfig, obstacle_stop_lengths
 from corridor_planner.obstacle_tracks import (ObstacleTrackConfig, ObstacleTracker, crossing_stop_lengths,
                                               detect_obstacles)
-from corridor_planner.yield_stop import YieldGate, YieldHistory, YieldStopConfig, standing_head_decides
+from corridor_planner.yield_stop import YieldGate, YieldHistory, YieldStopConfig
 from perception.camera import CameraRig, default_rig
 from perception.commands import COMMANDS, command_id, command_value_pairs
 from perception.contour import N_POINTS
@@ -571,7 +571,10 @@ class CorridorPlanner:
         decision = None
         departing = None
         if yld is not None and self.cfg.yield_stop.enabled and context in self.cfg.yield_stop.contexts:
-            standing_head = bool(yld[2]) if len(yld) > 2 else standing_head_decides(self.policy, float(speed))
+            if len(yld) > 2:  # a corridor source says which head decided
+                standing_head = bool(yld[2])
+            else:
+                standing_head = self.policy is not None and self.policy.standing_head_decides(float(speed))
             line, why = self.yield_gate.step(yld[0], yld[1], float(speed),
                                              self.yield_threshold(self.policy, planned), standing_head)
             decision = {"prob": float(yld[0]), "stop_m": float(yld[1]), "decision": why}

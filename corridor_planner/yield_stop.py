@@ -20,7 +20,8 @@ rest it needs a second or more to leave the line, and the head's next flicker wo
 
 A checkpoint with a standing yield head (perception.yield_head --as-standing-head) decides at a
 standstill from that head, whose probabilities are sharper: the gate then resumes under
-`standing_resume_threshold` instead (`standing_head_decides`; the caller says which head decided).
+`standing_resume_threshold` instead (the caller says which head decided:
+`ContourDiffPolicy.standing_head_decides`).
 
 History (`YieldHistory`, one per planner): a head that compares the image with the one
 `history_lag_s` before (perception.yield_head) gets the features of the earlier call closest to
@@ -34,7 +35,7 @@ from dataclasses import asdict, dataclass
 
 from perception.labels import EGO_LENGTH
 
-__all__ = ["YieldGate", "YieldHistory", "YieldStopConfig", "standing_head_decides", "yield_stop_line"]
+__all__ = ["YieldGate", "YieldHistory", "YieldStopConfig", "yield_stop_line"]
 
 
 @dataclass(frozen=True)
@@ -104,14 +105,6 @@ def yield_stop_line(prob: float, stop_m: float, speed: float, cfg: YieldStopConf
     if v * v > 2.0 * cfg.commit_decel * max(room, 0.0) and v > 0.5:
         return None, "committed"
     return max(float(stop_m), 0.0), "yield"
-
-
-def standing_head_decides(policy, speed: float) -> bool:
-    """Whether `policy`'s yield decision at `speed` (m/s) comes from its standing yield head
-    (perception.yield_head --as-standing-head: below the head's `below_mps`)."""
-    if getattr(policy, "standing_yield_head", None) is None:
-        return False
-    return float(speed) < float(policy.standing_below_mps)
 
 
 class YieldGate:

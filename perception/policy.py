@@ -150,6 +150,15 @@ class ContourDiffPolicy:
             lag = self.standing_yield_head.config.history_lag_s
         return lag
 
+    def standing_head_decides(self, speed) -> bool | np.ndarray:
+        """Whether the yield decision at the ego's speed (m/s, scalar or (B,)) comes from the
+        standing yield head (slower than its `below_mps`); False everywhere without one."""
+        sp = np.asarray(speed, dtype=np.float64)
+        if self.standing_yield_head is None:
+            return False if sp.ndim == 0 else np.zeros(sp.shape, bool)
+        out = sp < float(self.standing_below_mps)
+        return bool(out) if out.ndim == 0 else out
+
     @property
     def yield_on_pixels(self) -> bool:
         """True when the yield head reads the image's pixels (its own CNN), not the stride-8 features."""
@@ -183,13 +192,17 @@ class ContourDiffPolicy:
                 prev = x_prev[rows]
             return head(x[rows], cmd[rows], sp[rows], prev)
 
-        lg, stop = run(self.yield_head)
-        if self.standing_yield_head is not None:
-            standing = sp < float(self.standing_below_mps)
-            if standing.any():
-                lg_s, stop_s = run(self.standing_yield_head, standing)
-                lg, stop = lg.clone(), stop.clone()
-                lg[standing], stop[standing] = lg_s.to(lg.dtype), stop_s.to(stop.dtype)
+        standing = torch.as_tensor(np.atleast_1d(self.standing_head_decides(sp.numpy())))
+        if not standing.any():
+            lg, stop = run(self.yield_head)
+        elif standing.all():
+            lg, stop = run(self.standing_yield_head)
+        else:  # each row from its own head
+            lg_m, stop_m = run(self.yield_head, ~standing)
+            lg_s, stop_s = run(self.standing_yield_head, standing)
+            lg, stop = lg_m.new_empty(B), stop_m.new_empty(B)
+            lg[~standing], stop[~standing] = lg_m, stop_m
+            lg[standing], stop[standing] = lg_s.to(lg.dtype), stop_s.to(stop.dtype)
         return torch.sigmoid(lg).float().numpy(), stop.float().numpy()
 
     @torch.inference_mode()

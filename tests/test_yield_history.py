@@ -267,9 +267,7 @@ def test_a_standing_head_decides_while_the_ego_stands_and_the_main_head_otherwis
         want, _ = alone.predict_yield(imgs[i], "turn_left", 0.0, history=imgs[max(i - 3, 0)])
         assert plan.info["yield"]["prob"] == pytest.approx(float(want[0]), abs=1e-5), i
 
-    from corridor_planner.yield_stop import standing_head_decides
-
-    assert standing_head_decides(pol, 0.2) and not standing_head_decides(pol, 0.5)
-    assert not standing_head_decides(alone, 0.0) and not standing_head_decides(None, 0.0)
+    assert pol.standing_head_decides(0.2) and not pol.standing_head_decides(0.5)
+    assert not alone.standing_head_decides(0.0)
     with pytest.raises(ValueError, match="no yield head to keep"):
         train_yield_head(str(ck_plain), [str(d)], str(tmp_path / "run2"), cfg, progress=False)
