@@ -352,7 +352,7 @@ class CorridorPlanner:
         self.policy = policy
         self.model_loads = 0
         self.last_obstacle_mask: np.ndarray | None = None
-        self.last_yield: tuple[float, float] | None = None
+        self.last_yield: tuple[float, float, bool] | None = None
         self._frame = 0
         if config.k < 1 or not 0 <= config.template_samples <= config.k:
             raise ValueError(f"need k >= 1 and 0 <= template_samples <= k, got k={config.k}, "
@@ -403,8 +403,9 @@ class CorridorPlanner:
         """K candidate contours (K, 50, 2) for one image from the model (see the module docstring);
         the image's predicted obstacle mask (H, W) bool, when the model has an obstacle head and the
         obstacle stop line is on, is kept as `last_obstacle_mask` (else None); the yield head's
-        (probability, stop distance m), when the model has one, the yield stop line is on, `context`
-        is one of its contexts and `speed` (m/s) is given, as `last_yield` (else None)."""
+        (probability, stop distance m, whether the standing yield head decided), when the model has
+        one, the yield stop line is on, `context` is one of its contexts and `speed` (m/s) is given,
+        as `last_yield` (else None)."""
         cfg = self.cfg
         pol = self.load_model()
         want_obs = cfg.obstacle_stop.enabled and getattr(pol, "has_obstacle_head", False)
@@ -459,6 +460,8 @@ class CorridorPlanner:
                 import torch
 
                 torch.set_num_threads(threads)
+        if self.last_yield is not None:  # which head decided: its own resume threshold (yield_stop)
+            self.last_yield = (*self.last_yield, pol.standing_head_decides(float(speed)))
         return np.concatenate(out, 0)
 
     def yield_threshold(self, policy=None, command: str | None = None) -> float:
@@ -559,7 +562,7 @@ class CorridorPlanner:
         yld = None
         if self.corridor_source is not None:
             contours = self.corridor_source(image, planned)
-            if isinstance(contours, tuple):  # (contours, obstacle mask[, (yield probability, stop m)])
+            if isinstance(contours, tuple):  # (contours, obstacle mask[, (yield probability, stop m[, standing head])])
                 contours, obstacle_mask, *rest = contours
                 yld = rest[0] if rest else None
         else:
@@ -571,10 +574,7 @@ class CorridorPlanner:
         decision = None
         departing = None
         if yld is not None and self.cfg.yield_stop.enabled and context in self.cfg.yield_stop.contexts:
-            if len(yld) > 2:  # a corridor source says which head decided
-                standing_head = bool(yld[2])
-            else:
-                standing_head = self.policy is not None and self.policy.standing_head_decides(float(speed))
+            standing_head = len(yld) > 2 and bool(yld[2])  # a corridor source may leave it out
             line, why = self.yield_gate.step(yld[0], yld[1], float(speed),
                                              self.yield_threshold(self.policy, planned), standing_head)
             decision = {"prob": float(yld[0]), "stop_m": float(yld[1]), "decision": why}
