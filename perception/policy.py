@@ -22,7 +22,9 @@ Sampling variants (paper §III-C, §IV):
   the one that long before: pass that image's features (the third element an earlier call
   returned) as `yield_history`, or its image to `predict_yield(..., history=)`. A checkpoint with
   a standing yield head as well (`yield_head_standing`, perception.yield_head --as-standing-head)
-  decides from it where SPEED < its `below_mps` and from the yield head elsewhere;
+  decides from it where SPEED < its `below_mps` and from the yield head elsewhere; with a
+  `blend_below_mps` as well, the probability between the two speeds is the mean of both heads'
+  (the stop distance stays the yield head's);
 - noise templates: `templates=True` starts each sample from its command's template contour
   (perception.templates: the mean of K canonical training labels), `templates=[commands...]` sample j from the template of
   commands[j % len]; forward-noised to t0 with fresh noise per sample, then denoised from t0.
@@ -79,7 +81,7 @@ class ContourDiffPolicy:
     def __init__(self, model: ContourDiff, scheduler_config: SchedulerConfig, rig: CameraRig | None = None,
                  templates: torch.Tensor | None = None, sampling: SamplingConfig = SamplingConfig(),
                  meta: dict | None = None, obstacle_head=None, yield_head=None, standing_yield_head=None,
-                 standing_below_mps: float | None = None):
+                 standing_below_mps: float | None = None, standing_blend_below_mps: float | None = None):
         self.model = model.eval()
         self.obstacle_head = None if obstacle_head is None else obstacle_head.eval()
         self.yield_head = None if yield_head is None else yield_head.eval()
@@ -87,11 +89,22 @@ class ContourDiffPolicy:
         # --as-standing-head); the main head decides otherwise
         self.standing_yield_head = None if standing_yield_head is None else standing_yield_head.eval()
         self.standing_below_mps = standing_below_mps
+        # from standing_below_mps up to standing_blend_below_mps (m/s; None: no such band) the yield
+        # probability is the mean of both heads' (the standing head's history sees the cross traffic
+        # move). On 36 held-out expert episodes at 0.5-3 m/s (benchmarks/bench_yield_head.py) the
+        # mean's recall of "wait" is 0.836 against the yield head's 0.716, precision 0.709 / 0.676
+        self.standing_blend_below_mps = standing_blend_below_mps
         if self.standing_yield_head is not None:
             if self.yield_head is None:
                 raise ValueError("a standing yield head needs the main yield head beside it")
             if not (standing_below_mps is not None and math.isfinite(standing_below_mps) and standing_below_mps > 0):
                 raise ValueError(f"a standing yield head needs below_mps > 0 m/s, got {standing_below_mps!r}")
+            if standing_blend_below_mps is not None and not (
+                    math.isfinite(standing_blend_below_mps) and standing_blend_below_mps > standing_below_mps):
+                raise ValueError(f"the standing head's blend_below_mps must be finite and above its below_mps "
+                                 f"({standing_below_mps} m/s), got {standing_blend_below_mps!r}")
+        elif standing_blend_below_mps is not None:
+            raise ValueError("blend_below_mps needs a standing yield head")
             lags = {h.config.history_lag_s for h in (self.yield_head, self.standing_yield_head)} - {None}
             if len(lags) > 1:
                 raise ValueError(f"the yield heads compare with images of different ages: {sorted(lags)} s")
@@ -127,9 +140,13 @@ class ContourDiffPolicy:
         head = head_from_tensors(extra, config, c8)
         yhead = yield_head_from_tensors(extra, config, c8)
         shead = yield_head_from_tensors(extra, config, c8, "yield_head_standing", STANDING_PREFIX)
-        below = None if shead is None else float(config["yield_head_standing"]["below_mps"])
+        below = blend = None
+        if shead is not None:
+            below = float(config["yield_head_standing"]["below_mps"])
+            blend = config["yield_head_standing"].get("blend_below_mps")
+            blend = None if blend is None else float(blend)
         return cls(model, SchedulerConfig(**config["scheduler"]), rig, extra.get("templates"), samp, config, head,
-                   yhead, shead, below)
+                   yhead, shead, below, blend)
 
     @property
     def has_obstacle_head(self) -> bool:
@@ -157,6 +174,15 @@ class ContourDiffPolicy:
         if self.standing_yield_head is None:
             return False if sp.ndim == 0 else np.zeros(sp.shape, bool)
         out = sp < float(self.standing_below_mps)
+        return bool(out) if out.ndim == 0 else out
+
+    def standing_head_blends(self, speed) -> bool | np.ndarray:
+        """Whether the yield probability at the ego's speed (m/s, scalar or (B,)) is the mean of
+        both heads' (at or above `below_mps`, below `blend_below_mps`); False everywhere without a band."""
+        sp = np.asarray(speed, dtype=np.float64)
+        if self.standing_yield_head is None or self.standing_blend_below_mps is None:
+            return False if sp.ndim == 0 else np.zeros(sp.shape, bool)
+        out = (sp >= float(self.standing_below_mps)) & (sp < float(self.standing_blend_below_mps))
         return bool(out) if out.ndim == 0 else out
 
     @property
@@ -193,6 +219,7 @@ class ContourDiffPolicy:
             return head(x[rows], cmd[rows], sp[rows], prev)
 
         standing = torch.as_tensor(np.atleast_1d(self.standing_head_decides(sp.numpy())))
+        blend = torch.as_tensor(np.atleast_1d(self.standing_head_blends(sp.numpy())))
         if not standing.any():
             lg, stop = run(self.yield_head)
         elif standing.all():
@@ -203,7 +230,11 @@ class ContourDiffPolicy:
             lg, stop = lg_m.new_empty(B), stop_m.new_empty(B)
             lg[~standing], stop[~standing] = lg_m, stop_m
             lg[standing], stop[standing] = lg_s.to(lg.dtype), stop_s.to(stop.dtype)
-        return torch.sigmoid(lg).float().numpy(), stop.float().numpy()
+        p = torch.sigmoid(lg).float()
+        if blend.any():  # the mean of both heads' probabilities (these rows' came from the yield head)
+            lg_b, _ = run(self.standing_yield_head, blend)
+            p[blend] = 0.5 * (p[blend] + torch.sigmoid(lg_b).float())
+        return p.numpy(), stop.float().numpy()
 
     @torch.inference_mode()
     def predict_yield(self, images, command, speed, history=None) -> tuple[np.ndarray, np.ndarray]:

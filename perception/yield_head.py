@@ -39,7 +39,8 @@ A standing head (`--as-standing-head`, session 25): the trained head is stored b
 checkpoint's own yield head instead of replacing it (extra tensors `yield_head_standing.*`,
 config.json["yield_head_standing"], with `below_mps`), and `ContourDiffPolicy` takes the yield
 decision from it while the ego is slower than `below_mps` (YieldTrainConfig.standing_mps), from the
-main head otherwise. Waiting at the line is where one image fails (the cross traffic's motion is
+main head otherwise; with `blend_below_mps` (`--standing-blend-mps`, session 27), from `below_mps`
+up to that speed the probability is the mean of both heads'. Waiting at the line is where one image fails (the cross traffic's motion is
 not in it) and where the data's labels were nearly all "wait" until `collect --stop-at-line
 --line-hold`; a head with history trained on such data decides the standstill better, while the
 main head, trained over several DAgger-style rounds, keeps the moving decisions (closed loop,
@@ -276,6 +277,9 @@ class YieldTrainConfig:
     # with below_mps = standing_mps) beside its own yield head, which stays and must exist: the
     # policy decides from it while the ego is slower than standing_mps
     as_standing_head: bool = False
+    # ... and from standing_mps up to this speed (m/s; None: no band) the policy's yield probability
+    # is the mean of both heads' (config["yield_head_standing"]["blend_below_mps"])
+    standing_blend_mps: float | None = None
     head: YieldHeadConfig = field(default_factory=YieldHeadConfig)
 
     def to_dict(self) -> dict:
@@ -446,6 +450,10 @@ def train_yield_head(checkpoint: str | None, data_dirs, out: str, cfg: YieldTrai
         raise ValueError(f"yield head commands must be junction commands ({', '.join(JUNCTION_COMMANDS)}), "
                          f"got {list(cfg.commands)}")
     H, W = policy.image_hw
+    if cfg.standing_blend_mps is not None and not (
+            cfg.as_standing_head and math.isfinite(cfg.standing_blend_mps) and cfg.standing_blend_mps > cfg.standing_mps):
+        raise ValueError(f"standing_blend_mps needs as_standing_head and a speed above standing_mps "
+                         f"({cfg.standing_mps} m/s), got {cfg.standing_blend_mps!r}")
     if cfg.as_standing_head:
         if policy.yield_head is None:
             raise ValueError(f"--as-standing-head: {src} has no yield head to keep for the moving ego")
@@ -551,6 +559,8 @@ def train_yield_head(checkpoint: str | None, data_dirs, out: str, cfg: YieldTrai
               "source_checkpoint": str(src)}
     if cfg.as_standing_head:
         record["below_mps"] = float(cfg.standing_mps)
+        if cfg.standing_blend_mps is not None:
+            record["blend_below_mps"] = float(cfg.standing_blend_mps)
         save_checkpoint_with_head(src, run / "checkpoint", STANDING_PREFIX, "yield_head_standing",
                                   head.state_dict(), record)
     else:
@@ -589,15 +599,22 @@ def main(argv: list[str] | None = None) -> int:
                          "the ego stands (slower than --standing-mps)")
     ap.add_argument("--standing-mps", type=float, default=YieldTrainConfig.standing_mps,
                     help="standing: slower than this (m/s; --standing-balance and --as-standing-head)")
+    ap.add_argument("--standing-blend-mps", type=float, default=None,
+                    help="--as-standing-head: from --standing-mps up to this speed (m/s) the yield probability is "
+                         "the mean of both heads' (default: no such band)")
     ap.add_argument("--no-progress", action="store_true")
     a = ap.parse_args(argv)
     if not (a.standing_mps > 0 and math.isfinite(a.standing_mps)):
         ap.error("--standing-mps must be a speed > 0 m/s")
+    if a.standing_blend_mps is not None and not (a.as_standing_head and math.isfinite(a.standing_blend_mps)
+                                                 and a.standing_blend_mps > a.standing_mps):
+        ap.error("--standing-blend-mps needs --as-standing-head and a speed above --standing-mps")
     cfg = YieldTrainConfig(iters=a.iters, batch=a.batch, lr=a.lr, seed=a.seed, threads=a.threads,
                            weight_decay=a.weight_decay,
                            history=a.history, standing_balance=a.standing_balance,
                            command_balance=a.command_balance, commands=tuple(a.commands), finetune=a.finetune,
                            as_standing_head=a.as_standing_head, standing_mps=a.standing_mps,
+                           standing_blend_mps=a.standing_blend_mps,
                            head=YieldHeadConfig(use_speed=not a.no_speed, input=a.input))
     res = train_yield_head(a.checkpoint, a.data, a.out, cfg, progress=not a.no_progress)
     print(json.dumps(res["val"]))

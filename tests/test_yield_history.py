@@ -245,6 +245,7 @@ def test_a_standing_head_decides_while_the_ego_stands_and_the_main_head_otherwis
 
     pol = ContourDiffPolicy.from_checkpoint(tmp_path / "run" / "checkpoint")
     main = ContourDiffPolicy.from_checkpoint(DEFAULT_CHECKPOINT)
+    main.standing_blend_below_mps = None  # the shipped checkpoint's yield head alone from 0.5 m/s up
     alone = ContourDiffPolicy.from_checkpoint(runs["two"][0] / "checkpoint")  # the same training, as the only head
     assert pol.yield_history_lag_s == pytest.approx(0.3) and pol.standing_below_mps == 0.5
     z = np.load(d / "ep_000002.npz")
@@ -269,5 +270,35 @@ def test_a_standing_head_decides_while_the_ego_stands_and_the_main_head_otherwis
 
     assert pol.standing_head_decides(0.2) and not pol.standing_head_decides(0.5)
     assert not alone.standing_head_decides(0.0)
+
+    # blend_below_mps: from below_mps up to it, the mean of both heads' probabilities, the yield
+    # head's stop distance; the standing head alone below, the yield head alone above
+    import shutil
+
+    def with_blend(name, value):
+        ck = tmp_path / name
+        shutil.copytree(tmp_path / "run" / "checkpoint", ck)
+        c = json.loads((ck / "config.json").read_text())
+        c["yield_head_standing"]["blend_below_mps"] = value
+        (ck / "config.json").write_text(json.dumps(c))
+        return ck
+
+    blend = ContourDiffPolicy.from_checkpoint(with_blend("blend", 3.0))
+    speed = np.array([0.0, 0.3, 0.5, 1.5, 3.0, 8.0])
+    p, s = blend.predict_yield(img, "turn_left", speed, history=prev)
+    p_s, _ = alone.predict_yield(img, "turn_left", speed, history=prev)
+    p_m, s_m = main.predict_yield(img, "turn_left", speed)
+    band = (speed >= 0.5) & (speed < 3.0)
+    np.testing.assert_allclose(p[band], 0.5 * (p_s[band] + p_m[band]), atol=1e-5)
+    np.testing.assert_allclose(p[speed >= 3.0], p_m[speed >= 3.0], atol=1e-6)
+    np.testing.assert_allclose(p[speed < 0.5], p_s[speed < 0.5], atol=1e-5)
+    np.testing.assert_allclose(s[speed >= 0.5], s_m[speed >= 0.5], atol=1e-5)
+    assert list(blend.standing_head_blends(speed)) == list(band) and not blend.standing_head_decides(1.5)
+    assert not pol.standing_head_blends(1.5)  # no band in the checkpoint: none
+    with pytest.raises(ValueError, match="blend_below_mps must be finite and above its below_mps"):
+        ContourDiffPolicy.from_checkpoint(with_blend("blend_low", 0.4))
+    with pytest.raises(ValueError, match="standing_blend_mps needs as_standing_head"):
+        train_yield_head(str(DEFAULT_CHECKPOINT), [str(d)], str(tmp_path / "run3"),
+                         YieldTrainConfig(standing_blend_mps=3.0), progress=False)
     with pytest.raises(ValueError, match="no yield head to keep"):
         train_yield_head(str(ck_plain), [str(d)], str(tmp_path / "run2"), cfg, progress=False)
