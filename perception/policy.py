@@ -103,13 +103,13 @@ class ContourDiffPolicy:
                     math.isfinite(standing_blend_below_mps) and standing_blend_below_mps > standing_below_mps):
                 raise ValueError(f"the standing head's blend_below_mps must be finite and above its below_mps "
                                  f"({standing_below_mps} m/s), got {standing_blend_below_mps!r}")
-        elif standing_blend_below_mps is not None:
-            raise ValueError("blend_below_mps needs a standing yield head")
             lags = {h.config.history_lag_s for h in (self.yield_head, self.standing_yield_head)} - {None}
             if len(lags) > 1:
                 raise ValueError(f"the yield heads compare with images of different ages: {sorted(lags)} s")
             if self.standing_yield_head.config.input != self.yield_head.config.input:
                 raise ValueError("the standing yield head must read what the main yield head reads")
+        elif standing_blend_below_mps is not None:
+            raise ValueError("blend_below_mps needs a standing yield head")
         self._net = fuse_batchnorm(self.model)  # what predict() runs: BNs folded into the convs
         self.scheduler_config = scheduler_config
         self.ddpm = DDPMScheduler(scheduler_config)

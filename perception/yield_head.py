@@ -606,9 +606,6 @@ def main(argv: list[str] | None = None) -> int:
     a = ap.parse_args(argv)
     if not (a.standing_mps > 0 and math.isfinite(a.standing_mps)):
         ap.error("--standing-mps must be a speed > 0 m/s")
-    if a.standing_blend_mps is not None and not (a.as_standing_head and math.isfinite(a.standing_blend_mps)
-                                                 and a.standing_blend_mps > a.standing_mps):
-        ap.error("--standing-blend-mps needs --as-standing-head and a speed above --standing-mps")
     cfg = YieldTrainConfig(iters=a.iters, batch=a.batch, lr=a.lr, seed=a.seed, threads=a.threads,
                            weight_decay=a.weight_decay,
                            history=a.history, standing_balance=a.standing_balance,
