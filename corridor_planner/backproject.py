@@ -127,9 +127,15 @@ def _drop_small_holes(poly: Polygon, min_area: float = 1.0) -> Polygon:
 
 def _repair(poly: Polygon, point: np.ndarray, min_hole_area: float = 1.0) -> Polygon | None:
     """make_valid, keep the polygon part nearest `point`, drop holes smaller than min_hole_area
-    (slivers left by unions and self-touching outlines)."""
+    (slivers left by unions and self-touching outlines).
+
+    make_valid uses GEOS's "structure" method: about 20x faster than "linework" on the back-projected
+    rings (0.04 against 0.7-1.1 ms for the ~170-vertex rings folded at a camera seam), and the
+    area it keeps is the same to 0.6 % (session 28, 2,160 contours of three junction episodes:
+    the same reasons, median relative symmetric difference 0, p99 0.09 %). "linework" also keeps the
+    inverted lobes of a folded ring as pieces, which the nearest-part choice then drops."""
     if not poly.is_valid:
-        poly = shapely.make_valid(poly)
+        poly = shapely.make_valid(poly, method="structure")
     if not isinstance(poly, Polygon):
         poly = _largest_or_nearest(poly, point)
     if poly is None or poly.is_empty:
@@ -188,7 +194,7 @@ def add_blind_zone(poly: Polygon, cfg: BackprojectConfig = BackprojectConfig(), 
     if blocked is not None and not blocked.is_empty and hull.intersects(blocked):
         out = shapely.union_all([poly, hull.difference(blocked), foot])
         if not out.is_valid:
-            out = shapely.make_valid(out)
+            out = shapely.make_valid(out, method="structure")
         if not isinstance(out, Polygon):  # islands of the hull that the memory cut off go
             parts = [g for g in shapely.get_parts(out) if isinstance(g, Polygon) and g.contains(foot.centroid)]
             # poly is connected, so it lies in one part: the ego's, or the memory cut it off

@@ -52,8 +52,13 @@ class YieldStopConfig:
     # probability below resume_threshold (None: the yield threshold; 1: no hysteresis)
     # (0.35 and 2: with the shipped head on seeds 9000-9019 5 collisions, 49 successes of 60 junction
     # episodes; no hysteresis 10 / 48, 0.2 and 3 calls 5 / 43; docs/experiments/closed_loop.md, session 15)
+    # 3 calls since session 28: the standing head's false resumes (p 0.33-0.39 for two calls while
+    # the gap check says wait, turn_left 10134 and 10140) go. With the shipped heads, paired on 90
+    # fresh junction episodes (10150-10179): 4 / 1 / 77 / 9 (collisions / off-road / successes /
+    # timeouts) against 6 / 0 / 77 / 7 with 2 calls; tuning seeds 9000-9019: 1 / 0 / 58 / 1 against
+    # 1 / 0 / 59 / 0 (docs/experiments/closed_loop.md, sessions 27-28)
     resume_threshold: float | None = 0.35
-    resume_frames: int = 2
+    resume_frames: int = 3
     standstill_mps: float = 0.5
     # a car that resumed keeps going for go_hold_frames calls (0: off), or until it is faster
     # than go_hold_until_mps, unless the probability reaches go_hold_abort. Without it a car that

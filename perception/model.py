@@ -16,6 +16,14 @@ by every sample and every denoising step (`denoise`).
 
 Contour coordinates inside the model are normalized by the dataset's per-axis mean/std
 (`ContourNormalizer`, saved with the model).
+
+`ContourDiff.set_fast_inference(True)` (what `ContourDiffPolicy` does by default,
+`SamplingConfig.fast_inference`) changes how inference is computed, not what: on a CPU, in float32
+and without autograd, the transformer's linear layers run through oneDNN's fused linear (the MLP's
+GELU fused into its first layer) instead of MKL's GEMM, and the encoder in channels-last layout.
+The outputs agree to float rounding (about 1e-6; tests/test_model.py); one predict() call
+of the shipped checkpoint (6 corridors, 2 DDIM steps, both heads) takes about 20 % less time on
+this project's 2-core CPU (benchmarks/bench_sampling.py). Training (autograd on) never takes it.
 """
 from __future__ import annotations
 
@@ -29,6 +37,28 @@ from torch import nn
 from perception.commands import COMMANDS
 
 NULL_COMMAND = len(COMMANDS)  # index of the "no command" token
+
+
+def _onednn_linear_op():
+    """torch's oneDNN fused linear (the op its CPU compiler emits), or None where this build lacks it."""
+    try:
+        return torch.ops.mkldnn._linear_pointwise
+    except (AttributeError, RuntimeError):
+        return None
+
+
+_ONEDNN_LINEAR = _onednn_linear_op() if torch.backends.mkldnn.is_available() else None
+
+
+def linear(x: torch.Tensor, layer: nn.Linear, gelu: bool = False, fast: bool = False) -> torch.Tensor:
+    """layer(x), then GELU (erf form, nn.GELU's) if `gelu`. fast: through oneDNN's fused linear when
+    that applies (the op exists, x is a float32 CPU tensor, autograd is off); the same values to
+    float rounding. Anything else takes F.linear."""
+    if (fast and _ONEDNN_LINEAR is not None and x.dtype == torch.float32 and x.device.type == "cpu"
+            and layer.weight.dtype == torch.float32 and not torch.is_grad_enabled()):
+        return _ONEDNN_LINEAR(x, layer.weight, layer.bias, "gelu" if gelu else "none", [], "none" if gelu else "")
+    y = F.linear(x, layer.weight, layer.bias)
+    return F.gelu(y) if gelu else y
 
 
 @dataclass(frozen=True)
@@ -194,13 +224,14 @@ class Block(nn.Module):
             self.o2 = nn.Linear(d, d)
         self.n3 = nn.LayerNorm(d)
         self.mlp = nn.Sequential(nn.Linear(d, int(d * mlp_ratio)), nn.GELU(), nn.Linear(int(d * mlp_ratio), d))
+        self.fast = False  # ContourDiff.set_fast_inference
 
     def _heads(self, x):
         B, L, D = x.shape
         return x.view(B, L, self.h, D // self.h).transpose(1, 2)
 
     def precompute(self, img_tokens):
-        k, v = self.kv2(img_tokens).chunk(2, -1)
+        k, v = linear(img_tokens, self.kv2, fast=self.fast).chunk(2, -1)
         return self._heads(k), self._heads(v)
 
     def forward(self, x, kv=None, per_image: int = 1):
@@ -208,16 +239,17 @@ class Block(nn.Module):
         d_head) each: sample i attends to image i // per_image (its queries are stacked along the
         length axis, which is exact for attention and copies no image tokens)."""
         B, L, D = x.shape
-        q, k, v = self.qkv(self.n1(x)).chunk(3, -1)
+        f = self.fast
+        q, k, v = linear(self.n1(x), self.qkv, fast=f).chunk(3, -1)
         a = F.scaled_dot_product_attention(self._heads(q), self._heads(k), self._heads(v))
-        x = x + self.o1(a.transpose(1, 2).reshape(B, L, D))
+        x = x + linear(a.transpose(1, 2).reshape(B, L, D), self.o1, fast=f)
         if self.cross and kv is not None:
-            q2 = self.q2(self.n2(x))  # (S, L, D)
+            q2 = linear(self.n2(x), self.q2, fast=f)  # (S, L, D)
             if per_image > 1:
                 q2 = q2.reshape(B // per_image, per_image * L, D)
             a = F.scaled_dot_product_attention(self._heads(q2), kv[0], kv[1])  # (B', h, L', d)
-            x = x + self.o2(a.transpose(1, 2).reshape(B, L, D))
-        return x + self.mlp(self.n3(x))
+            x = x + linear(a.transpose(1, 2).reshape(B, L, D), self.o2, fast=f)
+        return x + linear(linear(self.n3(x), self.mlp[0], gelu=True, fast=f), self.mlp[2], fast=f)
 
 
 @dataclass
@@ -257,13 +289,29 @@ class ContourDiff(nn.Module):
         self.normalizer = ContourNormalizer()
         self.register_buffer("img_mean", torch.tensor(c.image_mean).view(1, 3, 1, 1))
         self.register_buffer("img_std", torch.tensor(c.image_std).view(1, 3, 1, 1))
+        self.fast_inference = False
+
+    def set_fast_inference(self, on: bool = True) -> "ContourDiff":
+        """Compute inference (autograd off, float32, CPU) through oneDNN's fused linear layers and a
+        channels-last encoder (the module docstring); the same outputs to float rounding. Returns self."""
+        self.fast_inference = bool(on)
+        for b in self.blocks:
+            b.fast = self.fast_inference
+        if self.fast_inference:
+            self.encoder.to(memory_format=torch.channels_last)
+        return self
 
     def encode(self, images: torch.Tensor) -> ImageContext:
         """images: (B, H, W, 3) uint8 or (B, 3, H, W) float in [0, 1] -> ImageContext."""
         if images.dtype == torch.uint8:
             images = images.permute(0, 3, 1, 2).float() / 255.0
         x = (images - self.img_mean) / self.img_std
-        maps = self.encoder.maps(x)
+        if self.fast_inference and not torch.is_grad_enabled() and x.device.type == "cpu":
+            # channels-last convolutions; the maps used leave in the default layout
+            maps = self.encoder.maps(x.contiguous(memory_format=torch.channels_last))
+            maps = {st: maps[st].contiguous() for st in {8, 16, *self.config.fine_strides}}
+        else:
+            maps = self.encoder.maps(x)
         f8, f16 = maps[8], maps[16]
         fine = tuple(maps[st] for st in self.config.fine_strides)
         kv = [None] * len(self.blocks)

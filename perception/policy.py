@@ -61,6 +61,9 @@ class SamplingConfig:
     guidance_scale: float = 1.0  # obstacle guidance
     guidance_margin_px: float = 1.0
     command_scale: float = 1.0  # classifier-free guidance weight of the command (1: plain conditioning)
+    # oneDNN's fused linear layers and a channels-last encoder on a CPU (ContourDiff.set_fast_inference):
+    # the same outputs to float rounding, about 20 % faster; False: torch's default kernels
+    fast_inference: bool = True
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -110,7 +113,8 @@ class ContourDiffPolicy:
                 raise ValueError("the standing yield head must read what the main yield head reads")
         elif standing_blend_below_mps is not None:
             raise ValueError("blend_below_mps needs a standing yield head")
-        self._net = fuse_batchnorm(self.model)  # what predict() runs: BNs folded into the convs
+        # what predict() runs: BNs folded into the convs, inference kernels per sampling.fast_inference
+        self._inference_net = fuse_batchnorm(self.model).set_fast_inference(sampling.fast_inference)
         self.scheduler_config = scheduler_config
         self.ddpm = DDPMScheduler(scheduler_config)
         self.ddim = DDIMScheduler(scheduler_config)
@@ -118,6 +122,15 @@ class ContourDiffPolicy:
         self.templates = templates  # (6, N, 2) image-normalized, or None
         self.sampling = sampling
         self.meta = meta or {}
+
+    @property
+    def _net(self) -> ContourDiff:
+        """The inference copy of the model, its kernels following `sampling.fast_inference` (the
+        sampling config may be replaced after construction)."""
+        net = self._inference_net
+        if net.fast_inference != bool(self.sampling.fast_inference):
+            net.set_fast_inference(self.sampling.fast_inference)
+        return net
 
     # ------------------------------------------------------------------ loading
     @classmethod

@@ -199,3 +199,34 @@ def test_model_config_from_an_older_file_samples_stride_8_only():
     d.pop("point_strides")
     assert ModelConfig.from_dict(d).point_strides == (8,)
     assert ModelConfig.from_dict(json.loads(json.dumps(ModelConfig(point_strides=(8, 4)).to_dict()))).point_strides == (8, 4)
+
+
+def test_fast_inference_gives_the_default_kernels_outputs():
+    """SamplingConfig.fast_inference (oneDNN's fused linear layers, a channels-last encoder) changes
+    the kernels, not the values: the same contours to float rounding, and autograd never takes it."""
+    from dataclasses import replace
+
+    from perception.model import linear
+    cfg = ModelConfig(d_model=32, n_heads=2, n_layers=2, enc_channels=(8, 16, 16, 16), point_strides=(8, 4))
+    torch.manual_seed(5)
+    m = ContourDiff(cfg).eval()
+    for p in list(m.head.parameters()) + [p for lin in m.point_feat_fine for p in lin.parameters()]:
+        torch.nn.init.normal_(p, std=0.1)
+    pol = ContourDiffPolicy(m, SchedulerConfig(), default_rig())
+    assert pol.sampling.fast_inference and pol._net.fast_inference
+    img = np.random.default_rng(2).integers(0, 255, (2, 96, 384, 3), dtype=np.uint8)
+    fast = pol.predict(img, ["turn_left", None], k=3, seed=1)
+    pol.sampling = replace(pol.sampling, fast_inference=False)
+    plain = pol.predict(img, ["turn_left", None], k=3, seed=1)
+    assert not pol._net.fast_inference and all(not b.fast for b in pol._net.blocks)
+    err = np.abs(fast - plain).max()
+    assert 0.0 <= err < 1e-5, err
+    assert np.abs(plain).max() > 0.1  # real contours, not zeros
+    # the linear layer itself, with and without the fused GELU
+    lin = torch.nn.Linear(32, 48)
+    x = torch.randn(3, 7, 32)
+    with torch.inference_mode():
+        assert torch.allclose(linear(x, lin, fast=True), lin(x), atol=1e-5)
+        assert torch.allclose(linear(x, lin, gelu=True, fast=True), torch.nn.functional.gelu(lin(x)), atol=1e-5)
+    y = linear(x, lin, gelu=True, fast=True)  # autograd on: torch's own kernels, exactly
+    assert y.requires_grad and torch.equal(y, torch.nn.functional.gelu(lin(x)))

@@ -150,3 +150,19 @@ def test_unseen_only_blind_zone_fills_no_seen_ground(rig, kind):
     near = near[np.linalg.norm(near.mean(1), axis=1) < 10.0].reshape(-1, 2)
     assert shapely.distance(shapely.points(near), gu.polygon).max() < 0.12
     assert build_corridor(gu.polygon).ok
+
+
+def test_repair_of_a_folded_ring_keeps_the_part_nearest_the_ego():
+    """A ring folded over itself (as at a seam between cameras): the repair keeps the part with
+    the ego exactly (up to the crossing at x = 10.75 m) and drops the small lobe beyond it."""
+    from corridor_planner.backproject import _repair
+    # a 10 x 6 m rectangle ahead of the ego whose far edge makes a bowtie loop (the lobe beyond x = 10)
+    ring = [(0, -3), (10, -3), (11, 1), (11, -1), (10, 3), (0, 3)]
+    poly = Polygon(ring)
+    assert not poly.is_valid
+    out = _repair(poly, np.zeros(2))
+    assert isinstance(out, Polygon) and out.is_valid
+    assert out.contains(shapely.points(1.0, 0.0))
+    main = Polygon([(0, -3), (10, -3), (10.75, 0), (10, 3), (0, 3)])  # up to the crossing
+    assert out.symmetric_difference(main).area < 1e-9, out.wkt
+    assert out.area == pytest.approx(62.25, abs=1e-9)

@@ -54,6 +54,12 @@ def test_extend_corridor_continues_the_usable_end_straight():
             DepartureConfig(**bad)
 
 
+def _cfg(overrides=()):
+    """The default planner, resuming after two calm calls (yield_stop.resume_frames, 3 by default):
+    these tests' probability sequences put the resume on call 2."""
+    return PlannerConfig().with_overrides(["yield_stop.resume_frames=2", *overrides])
+
+
 def _drive(rig, config, probs, mask, speeds=None, motions=None, cont=None, command="go_straight"):
     """Plans for a sequence of yield probabilities (stop line 3 m ahead) at the given speeds (and
     odometry: ego_motion per call; None: the previous plan followed) on the same samples (default:
@@ -72,8 +78,8 @@ def test_a_resumed_car_departs_briskly_and_an_obstacle_still_stops_it(rig):
     assert PlannerConfig().departure.enabled  # on by default (measured: docs/experiments/closed_loop.md)
     free = np.zeros((rig.height, rig.width), bool)
     probs = [0.9, 0.1, 0.1, 0.1]  # wait, two calm calls (the resume), one more call of the go hold
-    on = _drive(rig, PlannerConfig(), probs, free)
-    off = _drive(rig, PlannerConfig().with_overrides(["departure.enabled=false"]), probs, free)
+    on = _drive(rig, _cfg(), probs, free)
+    off = _drive(rig, _cfg(["departure.enabled=false"]), probs, free)
     assert [p.info["yield"]["decision"] for p in on] == ["yield", "hold", "go", "go"]
     assert [p.info["departure_m"] for p in on] == [None, None, 12.0, 12.0]
     assert all(p.info["departure_m"] is None for p in off)
@@ -83,17 +89,17 @@ def test_a_resumed_car_departs_briskly_and_an_obstacle_still_stops_it(rig):
     assert on[2].controls[0, 0] > off[2].controls[0, 0] + 0.5  # it accelerates harder
     assert on[2].ok and on[2].footprint_depth_m <= 0.01
     # a car 10 m ahead (rear bumper at 7.5 m) in the mask: the extension ends before it
-    blocked = _drive(rig, PlannerConfig(), probs, box_mask(rig, 10.0, 0.0))[2]
+    blocked = _drive(rig, _cfg(), probs, box_mask(rig, 10.0, 0.0))[2]
     assert blocked.info["departure_m"] is None or blocked.info["departure_m"] < 7.5
     assert float(np.max(blocked.states[:, 0])) + 2.5 <= 7.5
     # no obstacle mask (a checkpoint without the obstacle head): no evidence, no extension
-    assert _drive(rig, PlannerConfig(), probs, None)[2].info["departure_m"] is None
+    assert _drive(rig, _cfg(), probs, None)[2].info["departure_m"] is None
 
 
 def test_no_departure_without_a_wait_or_once_moving(rig):
     free = np.zeros((rig.height, rig.width), bool)
     # a car that never waited (no resume, no go hold)
-    assert all(p.info["departure_m"] is None for p in _drive(rig, PlannerConfig(), [0.1, 0.1], free))
+    assert all(p.info["departure_m"] is None for p in _drive(rig, _cfg(), [0.1, 0.1], free))
     # resumed: below extend_below_mps the reach grows with speed (min_length_m + lookahead_s x
     # speed); above it the chosen sample's own length replaces the consensus cap (two of six
     # samples stop 4 m shorter here), up to max_speed_mps
@@ -101,7 +107,7 @@ def test_no_departure_without_a_wait_or_once_moving(rig):
     assert (cfg.min_length_m, cfg.lookahead_s, cfg.extend_below_mps, cfg.max_speed_mps, cfg.distance_m) == \
         (12.0, 2.0, 3.0, 8.0, 30.0)
     mixed = np.stack([label_contour(rig, 3.0)] * 4 + [label_contour(rig, 2.0)] * 2)
-    ps = _drive(rig, PlannerConfig(), [0.9, 0.1, 0.1, 0.1, 0.1, 0.1, 0.1], free,
+    ps = _drive(rig, _cfg(), [0.9, 0.1, 0.1, 0.1, 0.1, 0.1, 0.1], free,
                 speeds=[0.0, 0.0, 0.0, 2.5, 4.0, 2.0, 8.5], cont=mixed)
     own = ps[4].candidates[ps[4].selected].features["usable_length_m"]
     assert ps[4].info["stop_cap_m"] < own - 3.0 and own < 17.0
@@ -109,11 +115,11 @@ def test_no_departure_without_a_wait_or_once_moving(rig):
     assert [p.info["departure_m"] for p in ps[2:]] == [12.0, 17.0, pytest.approx(own), pytest.approx(own), None]
     # for the other commands the departure ends at extend_below_mps: the usual caps from there on
     assert cfg.own_length_commands == ("go_straight",)
-    ps = _drive(rig, PlannerConfig(), [0.9, 0.1, 0.1, 0.1, 0.1, 0.1], free,
+    ps = _drive(rig, _cfg(), [0.9, 0.1, 0.1, 0.1, 0.1, 0.1], free,
                 speeds=[0.0, 0.0, 0.0, 2.5, 4.0, 2.0], cont=mixed, command="turn_right")
     assert [p.info["departure_m"] for p in ps[2:]] == [12.0, 17.0, None, None]
     # ... and ends once the car has driven distance_m since it resumed (odometry)
-    short = PlannerConfig().with_overrides(["departure.distance_m=1.5"])
+    short = _cfg(["departure.distance_m=1.5"])
     ps = _drive(rig, short, [0.9, 0.1, 0.1, 0.1, 0.1], free, motions=[(0.0, 0.0, 0.0)] * 3 + [(1.0, 0.0, 0.0)] * 2)
     assert [p.info["departure_m"] for p in ps[2:]] == [12.0, 12.0, None]
     # not outside its contexts: the same calls on the road have no yield gate at all
@@ -127,9 +133,9 @@ def test_departure_applies_to_its_commands_only(rig):
     free = np.zeros((rig.height, rig.width), bool)
     probs = [0.9, 0.1, 0.1]
     assert PlannerConfig().departure.commands == ("go_straight", "turn_right")
-    assert _drive(rig, PlannerConfig(), probs, free, command="turn_right")[2].info["departure_m"] == 12.0
-    assert _drive(rig, PlannerConfig(), probs, free, command="turn_left")[2].info["departure_m"] is None
-    on = PlannerConfig().with_overrides(['departure.commands=["turn_left"]'])
+    assert _drive(rig, _cfg(), probs, free, command="turn_right")[2].info["departure_m"] == 12.0
+    assert _drive(rig, _cfg(), probs, free, command="turn_left")[2].info["departure_m"] is None
+    on = _cfg(['departure.commands=["turn_left"]'])
     assert _drive(rig, on, probs, free, command="turn_left")[2].info["departure_m"] == 12.0
     for bad in (dict(commands=("reverse",)), dict(own_length_commands=("reverse",))):
         with pytest.raises(ValueError, match="unknown command"):

@@ -160,9 +160,10 @@ def test_a_guess_outside_goes_straight_to_the_rescue():
 def test_stop_solve_keeps_a_tight_right_turn_inside():
     """A right turn at a junction (seed 1100, episode 11, frames 10-29 of a 12-episode collect made
     in session 10; no images): at frame 29 the car turns hard (steering -0.54 rad) at 5.4 m/s and
-    every plan of the verification leaves the corridor by 7 cm, braking along the plan and along the
+    every plan of the verification leaves the corridor by 7-9 cm, braking along the plan and along the
     centre line included (the reference, ipopt, leaves it by 7.5 cm at the target speed). The
-    solve to stand still (`MPCConfig.verify_stop_solve`) stops inside."""
+    solve to stand still (`MPCConfig.verify_stop_solve`) stops inside. (7.7 cm until session 27,
+    8.5 cm since back-projection repairs folded rings with GEOS's "structure" method.)"""
     sys.path.insert(0, str(ROOT / "benchmarks"))
     import bench_mpc as B
     import corridor_planner.mpc as M
@@ -171,7 +172,7 @@ def test_stop_solve_keeps_a_tight_right_turn_inside():
     off = B.run_mpc(eps, "osqp", "closed", 400, MPCConfig(verify_stop_solve=False))
     assert off["solves"] == 19 and len(off["violating_frames"]) == 1
     bad = off["violating_frames"][0]
-    assert bad["frame"] == 19 and bad["depth_m"] == pytest.approx(0.077, abs=0.005)
+    assert bad["frame"] == 19 and bad["depth_m"] == pytest.approx(0.08, abs=0.01)
     infos = []
     real = M.MPC.solve
 

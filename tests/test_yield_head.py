@@ -236,7 +236,7 @@ def test_a_waiting_car_resumes_only_after_calm_calls_in_a_row():
     from corridor_planner.yield_stop import YieldGate
 
     g = YieldGate(YieldStopConfig(resume_threshold=0.2, resume_frames=3))
-    assert YieldStopConfig().resume_threshold == 0.35 and YieldStopConfig().resume_frames == 2
+    assert YieldStopConfig().resume_threshold == 0.35 and YieldStopConfig().resume_frames == 3
     assert g.step(0.9, 3.0, 0.0, 0.5) == (3.0, "yield") and g.waiting
     # a flicker under the yield threshold but above the resume threshold holds the car
     assert g.step(0.4, 3.1, 0.0, 0.5) == (3.1, "hold")
@@ -261,7 +261,8 @@ def test_a_standing_head_resumes_under_its_own_threshold():
                                      (True, YieldStopConfig(standing_resume_threshold=None), "hold")]:
         g = YieldGate(cfg)
         assert g.step(0.9, 3.0, 0.0, 0.6, standing_head) == (3.0, "yield")
-        assert g.step(0.45, 3.0, 0.0, 0.6, standing_head) == (3.0, "hold")
+        for _ in range(cfg.resume_frames - 1):  # the calm calls before the last one hold the car
+            assert g.step(0.45, 3.0, 0.0, 0.6, standing_head) == (3.0, "hold")
         assert g.step(0.45, 3.0, 0.0, 0.6, standing_head)[1] == want, (standing_head, cfg)
 
 
