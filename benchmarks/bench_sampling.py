@@ -1,12 +1,13 @@
 """ContourDiff sampling speed and quality: 6 corridors for one image, full DDPM vs the default sampler.
 
-    python benchmarks/bench_sampling.py --data DIR [--checkpoint CKPT] [--frames 100] [--repeats 30] [--threads 2]
+    python benchmarks/bench_sampling.py --data DIR [--checkpoint CKPT] [--frames 100] [--repeats 30] [--threads 2] [--torch-kernels]
 
 Prints one JSON object: ms_ddpm / ms_default (median wall-clock ms to produce 6 corridors for one
 image, the image encoder included, after warm-up), their p95, and the IoU of each sampler (mean
 over the 6 samples, unconditioned) on `--frames` valid frames of DIR. Torch threads: 2 (the
 machine's two cores, as `plan()` uses them) unless --threads says otherwise; on this VM one thread
-was as fast in its fast states and up to 1.5x slower in its slow ones.
+was as fast in its fast states and up to 1.5x slower in its slow ones. --torch-kernels: torch's
+default CPU kernels instead of the policy's oneDNN ones (SamplingConfig.fast_inference).
 """
 from __future__ import annotations
 
@@ -29,9 +30,14 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=100)
     ap.add_argument("--repeats", type=int, default=30)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--torch-kernels", action="store_true", help="torch's default kernels (fast_inference off)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     pol = ContourDiffPolicy.from_checkpoint(args.checkpoint)
+    if args.torch_kernels:
+        from dataclasses import replace
+
+        pol.sampling = replace(pol.sampling, fast_inference=False)
     ds = CorridorDataset(args.data, only_valid=True)
     idx = np.linspace(0, len(ds) - 1, min(args.frames, len(ds))).round().astype(int)
     H, W = pol.rig.height, pol.rig.width

@@ -404,7 +404,14 @@ def _machine() -> dict:
         load = os.getloadavg()
     except OSError:
         load = None
-    return {"cpu": cpu, "cores": os.cpu_count(), "loadavg_at_start": load, "python": platform.python_version()}
+    try:  # the vector unit torch's own kernels use (oneDNN picks its kernels by the same features)
+        import torch
+
+        isa = torch.backends.cpu.get_cpu_capability()
+    except (ImportError, AttributeError):
+        isa = None
+    return {"cpu": cpu, "cores": os.cpu_count(), "cpu_capability": isa, "loadavg_at_start": load,
+            "python": platform.python_version()}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -426,6 +433,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--k", type=int, default=None, help="contourdiff: corridors per frame (default: the checkpoint's)")
     ap.add_argument("--ddim-steps", type=int, default=None, help="contourdiff: DDIM steps (default: the checkpoint's)")
     ap.add_argument("--templates", action="store_true", help="contourdiff: start sampling from the command templates")
+    ap.add_argument("--torch-kernels", action="store_true",
+                    help="contourdiff: torch's default CPU kernels instead of oneDNN's fused ones "
+                         "(SamplingConfig.fast_inference; see closed_loop.run --help)")
     ap.add_argument("--yield-source", default="none", choices=["none", "expert", "oracle"],
                     help="contourdiff: where the junction stop line comes from (expert, oracle: privileged upper bounds)")
     ap.add_argument("--planner-set", action="append", default=[], metavar="KEY=VALUE",
@@ -456,7 +466,8 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError(f"--traffic must be a finite number >= 0, got {args.traffic}")
         from closed_loop.run import contourdiff_options
 
-        cd_options = contourdiff_options("contourdiff", args.k, args.ddim_steps, args.templates, args.yield_source)
+        cd_options = contourdiff_options("contourdiff", args.k, args.ddim_steps, args.templates, args.yield_source,
+                                         args.torch_kernels)
         overrides = tuple(args.planner_set)
         if overrides:
             from closed_loop.run import planner_config_options

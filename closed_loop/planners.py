@@ -357,7 +357,10 @@ class ContourDiffPlanner(_MPCPlanner):
     YIELD_SOURCES = (None, "expert", "oracle")
 
     def __init__(self, checkpoint: str | Path | None = None, k: int | None = None, sampler: str | None = None,
-                 steps: int | None = None, templates=None, policy=None, yield_source: str | None = None, **kw):
+                 steps: int | None = None, templates=None, policy=None, yield_source: str | None = None,
+                 fast_inference: bool | None = None, **kw):
+        """fast_inference: the policy's SamplingConfig.fast_inference (None: the checkpoint's / the
+        given policy's own)."""
         super().__init__(**kw)
         if yield_source not in self.YIELD_SOURCES:
             raise ValueError(f"yield_source must be one of {self.YIELD_SOURCES}, got {yield_source!r}")
@@ -370,6 +373,8 @@ class ContourDiffPlanner(_MPCPlanner):
             policy = ContourDiffPolicy.from_checkpoint(self.checkpoint)
         else:
             self.checkpoint = Path(checkpoint) if checkpoint is not None else None
+        if fast_inference is not None:
+            policy.sampling = replace(policy.sampling, fast_inference=bool(fast_inference))
         self.policy = policy
         self.k, self.sampler, self.steps, self.templates = k, sampler, steps, templates
         from perception.camera import default_rig

@@ -73,8 +73,10 @@ def set_torch_threads(n: int | None) -> None:
 
 
 def contourdiff_options(planner: str, k: int | None, steps: int | None, templates: bool,
-                        yield_source: str | None = None) -> dict:
-    """The contourdiff planner's sampling options from the command line ({} for other planners)."""
+                        yield_source: str | None = None, torch_kernels: bool = False) -> dict:
+    """The contourdiff planner's sampling options from the command line ({} for other planners).
+    torch_kernels: the model runs on torch's default CPU kernels, not oneDNN's fused ones
+    (perception.policy.SamplingConfig.fast_inference; the same values to float rounding)."""
     if planner != "contourdiff":
         return {}
     if yield_source in (None, "none"):
@@ -88,6 +90,8 @@ def contourdiff_options(planner: str, k: int | None, steps: int | None, template
     out = {"k": k, "steps": steps, "templates": True if templates else None}
     if yield_source is not None:
         out["yield_source"] = yield_source
+    if torch_kernels:
+        out["fast_inference"] = False
     return out
 
 
@@ -398,6 +402,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--k", type=int, default=None, help="contourdiff: corridors sampled per frame (default: the checkpoint's)")
     ap.add_argument("--ddim-steps", type=int, default=None, help="contourdiff: DDIM steps (default: the checkpoint's)")
     ap.add_argument("--templates", action="store_true", help="contourdiff: start sampling from the command templates")
+    ap.add_argument("--torch-kernels", action="store_true",
+                    help="contourdiff: torch's default CPU kernels instead of oneDNN's fused linear layers and a "
+                         "channels-last encoder (SamplingConfig.fast_inference; the same values to float rounding, "
+                         "slower; episodes can differ, as with any rounding change)")
     ap.add_argument("--yield-source", default="none", choices=["none", "expert", "oracle"],
                     help="contourdiff: where the junction stop line comes from (expert, oracle: privileged upper bounds)")
     ap.add_argument("--planner-set", action="append", default=[], metavar="KEY=VALUE",
@@ -420,7 +428,8 @@ def main(argv: list[str] | None = None) -> int:
                             checkpoint=args.checkpoint, planner_overrides=tuple(args.planner_set),
                             keep_crashed=args.keep_crashed)
         planner = make_planner(cfg.planner, checkpoint=cfg.checkpoint, fallback_decel=cfg.fallback_decel,
-                               **contourdiff_options(cfg.planner, args.k, args.ddim_steps, args.templates, args.yield_source),
+                               **contourdiff_options(cfg.planner, args.k, args.ddim_steps, args.templates, args.yield_source,
+                                                    args.torch_kernels),
                                **planner_config_options(cfg.planner, cfg.planner_overrides))
     except CheckpointMissing as e:
         print(f"run: error: {e}", file=sys.stderr)

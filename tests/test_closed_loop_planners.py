@@ -72,3 +72,19 @@ def test_deadline_and_forced_solver_failures_fall_back():
     rec = run_episode(EpisodeConfig("follow_lane", seed=0, planner="oracle", traffic=0.0, max_steps=5,
                                     scenario="highway"))
     assert rec["fallbacks"] == 0 and rec["statuses"].get("ok", 0) >= 4
+
+
+def test_torch_kernels_option_reaches_the_policy():
+    """--torch-kernels: contourdiff_options says fast_inference False and the planner's policy
+    samples with torch's default kernels; without it the options do not name it."""
+    from closed_loop.planners import ContourDiffPlanner
+    from closed_loop.run import contourdiff_options
+    from perception.policy import ContourDiffPolicy
+
+    assert "fast_inference" not in contourdiff_options("contourdiff", None, None, False)
+    opts = contourdiff_options("contourdiff", None, None, False, None, True)
+    assert opts["fast_inference"] is False
+    pol = ContourDiffPolicy.from_checkpoint()
+    assert pol.sampling.fast_inference
+    pl = ContourDiffPlanner(policy=pol, **opts)
+    assert pl.policy.sampling.fast_inference is False and not pl.policy._net.fast_inference
