@@ -21,9 +21,10 @@ Contour coordinates inside the model are normalized by the dataset's per-axis me
 `SamplingConfig.fast_inference`) changes how inference is computed, not what: on a CPU, in float32
 and without autograd, the transformer's linear layers run through oneDNN's fused linear (the MLP's
 GELU fused into its first layer) instead of MKL's GEMM, and the encoder in channels-last layout.
-The outputs agree to float rounding (about 1e-6; tests/test_model.py); one predict() call
-of the shipped checkpoint (6 corridors, 2 DDIM steps, both heads) takes about 20 % less time on
-this project's 2-core CPU (benchmarks/bench_sampling.py). Training (autograd on) never takes it.
+The outputs agree to float rounding (about 1e-6; tests/test_model.py). One predict() call of
+the shipped checkpoint (6 corridors, 2 DDIM steps) took 4-10 % less time on session 28's AMD host
+(medians of blocks of calls alternating between the two, one or two threads); one linear layer of
+the transformer's shape 0.60 ms against MKL's 0.91. Training (autograd on) never takes it.
 """
 from __future__ import annotations
 

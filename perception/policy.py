@@ -62,7 +62,7 @@ class SamplingConfig:
     guidance_margin_px: float = 1.0
     command_scale: float = 1.0  # classifier-free guidance weight of the command (1: plain conditioning)
     # oneDNN's fused linear layers and a channels-last encoder on a CPU (ContourDiff.set_fast_inference):
-    # the same outputs to float rounding, about 20 % faster; False: torch's default kernels
+    # the same outputs to float rounding, 4-10 % faster per call; False: torch's default kernels
     fast_inference: bool = True
 
     def to_dict(self) -> dict:
