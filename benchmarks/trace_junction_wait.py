@@ -2,6 +2,7 @@
 
     python benchmarks/trace_junction_wait.py --command go_straight --seed 9905 [--checkpoint CKPT] [--every 10]
                                              [--torch-threads 1] [--traffic X] [--planner-set KEY=VALUE ...]
+                                             [--gap-check]
 
 Runs one closed-loop episode as `closed_loop.run` does (the default ContourDiff planner) and records,
 for every planning call, the plan's status, the ego's speed (m/s), the yield head's decision
@@ -11,6 +12,15 @@ usable length, the consensus / memory cap and the departure's reach (`Plan.info[
 `["departure_m"]`, m) and every candidate's usable length (m). Output: the episode's outcome and steps, per-status counts,
 the steps held by each yield decision, the longest run of "yield" decisions, and every
 `--every`-th step's row.
+
+--gap-check: beside the yield decision, the privileged gap check of the oracle planner
+(closed_loop.oracle: the other vehicles' predicted sweeps against the command's route) at the same
+step: `gap_check` "wait" (with `gap_wait_m`, how far ahead of the ego's centre it would stop) or
+"go". Only a probe: it sees the simulator's state, and the ego drives on the model's decisions
+alone. The output then also counts the calls on which the model lets the ego go or keep going while
+the gap check says wait (`head_go_while_gap_waits`) and lists every resume from a wait (`resumes`:
+the step, the probability and the gap check there, and how many steps later the gap check first
+said go).
 """
 from __future__ import annotations
 
@@ -26,10 +36,26 @@ from closed_loop.run import EpisodeConfig, run_episode  # noqa: E402
 
 
 def trace(command: str, seed: int, checkpoint: str | None = None,
-          overrides: tuple[str, ...] = (), traffic: float = 1.0) -> tuple[dict, list[dict]]:
-    """-> (the episode record, one row per planning call)."""
+          overrides: tuple[str, ...] = (), traffic: float = 1.0,
+          gap_check: bool = False) -> tuple[dict, list[dict]]:
+    """-> (the episode record, one row per planning call). gap_check: each row also holds the
+    oracle's gap check at that step (the module docstring)."""
+    import closed_loop.planners as cpl
+    from closed_loop.oracle import CorridorOracle, OracleConfig
+
     rows: list[dict] = []
     orig = cpm.CorridorPlanner.plan
+    gap: dict = {}
+    orig_reset, orig_act = cpl.ContourDiffPlanner._reset, cpl.ContourDiffPlanner._act
+
+    def reset(self, env):
+        orig_reset(self, env)
+        self._trace_gap = CorridorOracle(env, self.command, self.scenario, OracleConfig())
+
+    def act(self, env, frame):
+        cor = self._trace_gap.corridor(env)  # the state the model decides on, before it acts
+        gap["now"] = ("wait", float(cor.length_ahead)) if cor.cut_kind == "predicted" else ("go", None)
+        return orig_act(self, env, frame)
 
     def plan(self, *a, **k):
         p = orig(self, *a, **k)
@@ -42,15 +68,35 @@ def trace(command: str, seed: int, checkpoint: str | None = None,
                      "own_length_m": None if sel is None else sel.features.get("usable_length_m"),
                      "stop_cap_m": p.info.get("stop_cap_m"), "departure_m": p.info.get("departure_m"),
                      "candidate_lengths_m": [c.features.get("usable_length_m") for c in p.candidates]})
+        if gap_check:
+            g = gap.pop("now", (None, None))
+            rows[-1].update(gap_check=g[0], gap_wait_m=g[1])
         return p
 
     cpm.CorridorPlanner.plan = plan
+    if gap_check:
+        cpl.ContourDiffPlanner._reset, cpl.ContourDiffPlanner._act = reset, act
     try:
         rec = run_episode(EpisodeConfig(command=command, seed=seed, planner="contourdiff", checkpoint=checkpoint,
                                         planner_overrides=tuple(overrides), traffic=float(traffic)))
     finally:
         cpm.CorridorPlanner.plan = orig
+        cpl.ContourDiffPlanner._reset, cpl.ContourDiffPlanner._act = orig_reset, orig_act
     return rec, rows
+
+
+def gap_summary(rows: list[dict]) -> dict:
+    """From rows with a gap check: the calls on which the model goes (or keeps going) while the gap
+    check waits, and every resume from a wait ("yield" / "hold" -> "go") with the gap check there."""
+    moving = ("go", "going")
+    against = sum(1 for r in rows if r.get("yield_decision") in moving and r.get("gap_check") == "wait")
+    resumes = []
+    for i in range(1, len(rows)):
+        if rows[i].get("yield_decision") == "go" and rows[i - 1].get("yield_decision") in ("yield", "hold"):
+            later = next((j - i for j in range(i, len(rows)) if rows[j].get("gap_check") == "go"), None)
+            resumes.append({"step": i, "yield_prob": rows[i].get("yield_prob"), "gap_check": rows[i].get("gap_check"),
+                            "gap_go_after_steps": later})
+    return {"head_go_while_gap_waits": against, "resumes": resumes}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -63,11 +109,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--traffic", type=float, default=1.0, help="traffic density scale, as in closed_loop.run")
     ap.add_argument("--planner-set", action="append", default=[], metavar="KEY=VALUE",
                     help="corridor_planner.PlannerConfig override, as in closed_loop.run (repeatable)")
+    ap.add_argument("--gap-check", action="store_true",
+                    help="also the oracle's privileged gap check per step, and where the model goes against it")
     args = ap.parse_args(argv)
     from closed_loop.run import set_torch_threads
 
     set_torch_threads(args.torch_threads)
-    rec, rows = trace(args.command, args.seed, args.checkpoint, tuple(args.planner_set), args.traffic)
+    rec, rows = trace(args.command, args.seed, args.checkpoint, tuple(args.planner_set), args.traffic, args.gap_check)
     status, decisions, run, longest = {}, {}, 0, 0
     for r in rows:
         status[r["status"]] = status.get(r["status"], 0) + 1
@@ -80,6 +128,7 @@ def main(argv: list[str] | None = None) -> int:
            "traffic": args.traffic,
            "outcome": rec["outcome"], "steps": rec["steps"], "statuses": status, "yield_decisions": decisions,
            "longest_yield_run_steps": longest,
+           **(gap_summary(rows) if args.gap_check else {}),
            "rows": [{"step": i, **r} for i, r in enumerate(rows) if i % max(1, args.every) == 0]}
     print(json.dumps(out, indent=1, default=float))
     return 0
