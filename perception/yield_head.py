@@ -280,6 +280,10 @@ class YieldTrainConfig:
     # ... and from standing_mps up to this speed (m/s; None: no band) the policy's yield probability
     # is the mean of both heads' (config["yield_head_standing"]["blend_below_mps"])
     standing_blend_mps: float | None = None
+    # train (and validate) on the frames slower than this only (m/s; None: every speed). A standing
+    # head decides below its blend band's top speed; the moving frames above it are most of the
+    # data and teach it what it is never asked (session 29)
+    max_speed_mps: float | None = None
     head: YieldHeadConfig = field(default_factory=YieldHeadConfig)
 
     def to_dict(self) -> dict:
@@ -298,7 +302,8 @@ def _episode_command(path) -> str:
 def _episodes(data_dirs, cfg: YieldTrainConfig):
     """Yield (split, images (T, H, W, 3) uint8, commands (T,), speeds (T,) m/s, yield stops (T,) m
     (NaN: go), earlier images (T, H, W, 3) uint8 or None, their lag s or None) per episode with yield
-    labels, junction commands in intersection scenes only (earlier images with cfg.history)."""
+    labels, junction commands in intersection scenes only (earlier images with cfg.history), slower
+    than cfg.max_speed_mps when set."""
     from perception.data import EPISODE_GLOB, validation_episodes, validation_episodes_by_group
 
     if cfg.val_split not in ("per_command", "every_nth"):
@@ -320,6 +325,8 @@ def _episodes(data_dirs, cfg: YieldTrainConfig):
                     continue
                 cmd = z["command"]
                 keep = np.isin(cmd, [command_id(c) for c in cfg.commands])
+                if cfg.max_speed_mps is not None:
+                    keep &= z["ego_speed"] < cfg.max_speed_mps
                 if not keep.any():
                     continue
                 prev, lag = None, None
@@ -450,6 +457,8 @@ def train_yield_head(checkpoint: str | None, data_dirs, out: str, cfg: YieldTrai
         raise ValueError(f"yield head commands must be junction commands ({', '.join(JUNCTION_COMMANDS)}), "
                          f"got {list(cfg.commands)}")
     H, W = policy.image_hw
+    if cfg.max_speed_mps is not None and not (math.isfinite(cfg.max_speed_mps) and cfg.max_speed_mps > 0):
+        raise ValueError(f"max_speed_mps must be a speed > 0 m/s or None, got {cfg.max_speed_mps!r}")
     if cfg.standing_blend_mps is not None and not (
             cfg.as_standing_head and math.isfinite(cfg.standing_blend_mps) and cfg.standing_blend_mps > cfg.standing_mps):
         raise ValueError(f"standing_blend_mps needs as_standing_head and a speed above standing_mps "
@@ -602,16 +611,20 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--standing-blend-mps", type=float, default=None,
                     help="--as-standing-head: from --standing-mps up to this speed (m/s) the yield probability is "
                          "the mean of both heads' (default: no such band)")
+    ap.add_argument("--max-speed", type=float, default=None, metavar="MPS",
+                    help="train and validate on the frames slower than this only (m/s; default: every speed)")
     ap.add_argument("--no-progress", action="store_true")
     a = ap.parse_args(argv)
     if not (a.standing_mps > 0 and math.isfinite(a.standing_mps)):
         ap.error("--standing-mps must be a speed > 0 m/s")
+    if a.max_speed is not None and not (a.max_speed > 0 and math.isfinite(a.max_speed)):
+        ap.error("--max-speed must be a speed > 0 m/s")
     cfg = YieldTrainConfig(iters=a.iters, batch=a.batch, lr=a.lr, seed=a.seed, threads=a.threads,
                            weight_decay=a.weight_decay,
                            history=a.history, standing_balance=a.standing_balance,
                            command_balance=a.command_balance, commands=tuple(a.commands), finetune=a.finetune,
                            as_standing_head=a.as_standing_head, standing_mps=a.standing_mps,
-                           standing_blend_mps=a.standing_blend_mps,
+                           standing_blend_mps=a.standing_blend_mps, max_speed_mps=a.max_speed,
                            head=YieldHeadConfig(use_speed=not a.no_speed, input=a.input))
     res = train_yield_head(a.checkpoint, a.data, a.out, cfg, progress=not a.no_progress)
     print(json.dumps(res["val"]))

@@ -145,6 +145,24 @@ def test_finetune_starts_from_the_checkpoints_head_and_commands_filter_frames(he
                          replace(CFG, commands=("follow_lane",)), progress=False)
 
 
+def test_max_speed_keeps_the_slower_frames_only(yield_data, tmp_path, plain_checkpoint):
+    from dataclasses import replace
+
+    # episodes 0, 1, 3, 4 train and 2, 5 validate (CFG's split); frames at >= 4.5 m/s are dropped
+    speeds = [np.load(yield_data / f"ep_{e:06d}.npz")["ego_speed"] for e in range(6)]
+    want_train = sum(int((speeds[e] < 4.5).sum()) for e in (0, 1, 3, 4))
+    want_val = sum(int((speeds[e] < 4.5).sum()) for e in (2, 5))
+    assert 0 < want_train < 4 * 24 and 0 < want_val < 2 * 24
+    cfg = replace(CFG, iters=2, val_interval=2, ckpt_interval=2, max_speed_mps=4.5)
+    res = train_yield_head(str(plain_checkpoint), [str(yield_data)], str(tmp_path / "slow"), cfg, progress=False)
+    assert (res["frames_train"], res["frames_val"]) == (want_train, want_val)
+    assert res["train"]["max_speed_mps"] == 4.5
+    for bad in (0.0, -1.0, float("nan")):
+        with pytest.raises(ValueError, match="max_speed_mps"):
+            train_yield_head(str(plain_checkpoint), [str(yield_data)], str(tmp_path / "bad"),
+                             replace(cfg, max_speed_mps=bad), progress=False)
+
+
 def test_a_checkpoint_with_a_yield_head_samples_the_same_corridors(head_run, yield_data, plain_checkpoint):
     out, _ = head_run
     plain = ContourDiffPolicy.from_checkpoint(plain_checkpoint)
