@@ -3,7 +3,8 @@
     python -m closed_loop.collect --out DIR --episodes N --seed S [--workers W] [--commands ...]
                                   [--traffic X] [--randomize-appearance] [--lane-change-delay LO HI]
                                   [--stop-at-line SHARE] [--line-hold LO HI] [--stationary-stride K]
-                                  [--conflict-window S] [--yield-label-crossing-speed V] [--history-lag STEPS]
+                                  [--conflict-window S] [--yield-label-crossing-speed V] [--yield-label-routes own|any]
+                                  [--history-lag STEPS]
 
 Episode i (0-based) drives the i-th command of a repeating schedule (lane changes, whose episodes
 are short, three times per cycle; `CollectConfig.command_weights`) with seed `S + i`, in the
@@ -74,6 +75,10 @@ class CollectConfig:
     # m/s: the yield labels' gap check (FrameDecisions) assumes the ego crosses the junction no
     # faster than this (None: the scenario's cruise speed, the expert's crossing)
     yield_label_crossing_speed_mps: float | None = None
+    # whose routes the yield labels' gap check sweeps the other vehicles along (OracleConfig.
+    # others_routes): "own", their own (privileged: highway-env's cars do not signal), or "any",
+    # every route their lanes allow (what one image can show; session 29)
+    yield_label_others_routes: str = "own"
     # also store, for every logged frame, the front camera's image of this many policy steps before
     # it (`prev_image`, and its step `prev_step`; the episode's first image where the episode is
     # younger): what a yield head that sees the cross traffic move trains on
@@ -99,6 +104,8 @@ class CollectConfig:
         v = self.yield_label_crossing_speed_mps
         if v is not None and not (v > 0.0 and math.isfinite(v)):
             raise ValueError(f"yield_label_crossing_speed_mps must be a finite speed > 0 m/s or None, got {v!r}")
+        if self.yield_label_others_routes not in ("own", "any"):
+            raise ValueError(f"yield_label_others_routes must be 'own' or 'any', got {self.yield_label_others_routes!r}")
         lag = self.history_lag_steps
         if isinstance(lag, bool) or not isinstance(lag, (int, np.integer)) or lag < 0:
             raise ValueError(f"history_lag_steps must be an integer >= 0 (policy steps), got {lag!r}")
@@ -168,7 +175,8 @@ def run_episode(index: int, cfg: CollectConfig, out_dir: str) -> dict:
     horizon = int(math.ceil(cfg.label.horizon_s / dt))
     n_others = others_steps(cfg.label, dt)
     poses, speeds, actions, frames, snaps = [], [], [], [], []
-    decisions = FrameDecisions.start(env, command, sc, cfg.yield_label_crossing_speed_mps)
+    decisions = FrameDecisions.start(env, command, sc, cfg.yield_label_crossing_speed_mps,
+                                     cfg.yield_label_others_routes)
     history = ImageHistory(cfg.history_lag_steps)
     t0 = time.perf_counter()
     status, step = None, 0
@@ -277,14 +285,17 @@ class FrameDecisions:
         self.rows: list[tuple[str, float, float]] = []
 
     @classmethod
-    def start(cls, env, command: str, scenario, crossing_speed_mps: float | None = None) -> "FrameDecisions":
+    def start(cls, env, command: str, scenario, crossing_speed_mps: float | None = None,
+              others_routes: str = "own") -> "FrameDecisions":
         """crossing_speed_mps: the gap check's top crossing speed (m/s; None: the scenario's cruise
-        speed; CollectConfig.yield_label_crossing_speed_mps)."""
+        speed; CollectConfig.yield_label_crossing_speed_mps); others_routes: OracleConfig.others_routes
+        (CollectConfig.yield_label_others_routes)."""
         from closed_loop.oracle import CorridorOracle, OracleConfig
 
         oracle = None
         if scenario.scenario_class == "intersection":
-            oracle = CorridorOracle(env, command, scenario, OracleConfig(crossing_speed_mps=crossing_speed_mps))
+            oracle = CorridorOracle(env, command, scenario, OracleConfig(crossing_speed_mps=crossing_speed_mps,
+                                                                         others_routes=others_routes))
         return cls(oracle)
 
     def record(self, env, expert) -> None:
@@ -531,14 +542,18 @@ def parse_commands(values: list[str] | None) -> tuple[str, ...]:
 
 def add_label_arguments(ap: argparse.ArgumentParser) -> None:
     """The logging options that collect and dagger share: --conflict-window, --yield-label-crossing-speed,
-    --history-lag (CollectConfig's label.conflict_window_s, yield_label_crossing_speed_mps,
-    history_lag_steps)."""
+    --yield-label-routes, --history-lag (CollectConfig's label.conflict_window_s,
+    yield_label_crossing_speed_mps, yield_label_others_routes, history_lag_steps)."""
     ap.add_argument("--conflict-window", type=float, default=LabelConfig.conflict_window_s, metavar="S",
                     help="also cut each label where another vehicle will be within S s after the ego "
                          "(perception.labels; 0: the paper's label, default %(default)s)")
     ap.add_argument("--yield-label-crossing-speed", type=float, default=None, metavar="V",
                     help="the yield labels' gap check assumes the ego crosses a junction at <= V m/s "
                          "(default: the scenario's cruise speed, the expert's crossing)")
+    ap.add_argument("--yield-label-routes", choices=["own", "any"], default="own",
+                    help="the yield labels' gap check sweeps the other vehicles along their own routes (own, "
+                         "privileged: no image shows where a car will turn) or along every route their lanes "
+                         "allow (any; default %(default)s)")
     ap.add_argument("--history-lag", type=int, default=0, metavar="STEPS",
                     help="also store each logged frame's image from STEPS policy steps earlier (prev_image: "
                          "what a yield head that sees motion trains on; default 0: none)")
@@ -577,6 +592,7 @@ def main(argv: list[str] | None = None) -> int:
                             lane_change_delay_s=tuple(args.lane_change_delay),
                             label=LabelConfig(conflict_window_s=args.conflict_window),
                             yield_label_crossing_speed_mps=args.yield_label_crossing_speed,
+                            yield_label_others_routes=args.yield_label_routes,
                             history_lag_steps=args.history_lag, stationary_stride=args.stationary_stride,
                             stop_at_line_fraction=args.stop_at_line, line_hold_s=tuple(args.line_hold))
         m = collect(args.out, args.episodes, cfg, workers=args.workers, progress=not args.quiet)

@@ -166,7 +166,8 @@ def run_episode(index: int, cfg: DaggerConfig, out_dir: str) -> dict:
     n_others = others_steps(cc.label, dt)
     limit = int(min(cfg.max_steps, sc.max_steps) if cfg.max_steps else sc.max_steps)
     frames, steps, poses, speeds, actions, futures, others = [], [], [], [], [], [], []
-    decisions = FrameDecisions.start(env, command, sc, cc.yield_label_crossing_speed_mps)
+    decisions = FrameDecisions.start(env, command, sc, cc.yield_label_crossing_speed_mps,
+                                     cc.yield_label_others_routes)
     history = ImageHistory(cc.history_lag_steps)
     branch_crashed = branch_braked = 0
     expert_steps = fallbacks = 0
@@ -285,6 +286,7 @@ def main(argv: list[str] | None = None) -> int:
                            label=LabelConfig(conflict_window_s=args.conflict_window),
                            stationary_stride=args.stationary_stride,
                            yield_label_crossing_speed_mps=args.yield_label_crossing_speed,
+                           yield_label_others_routes=args.yield_label_routes,
                            history_lag_steps=args.history_lag)
         cfg = DaggerConfig(collect=cc, checkpoint=args.checkpoint, beta=args.beta, max_steps=args.max_steps,
                            branch_brake_alternative=not args.no_brake_alternative)

@@ -59,6 +59,10 @@ class OracleConfig:
     cut_margin_m: float = 1.0  # the corridor ends this far before the vehicle
     predict_s: float = 7.0  # sweep other vehicles along their routes (0: current footprints only)
     predict_inflate_m: float = 0.3  # sweeps are this much wider than the vehicle on each side
+    # whose routes the sweeps follow: "own", each vehicle's own route (privileged: highway-env's
+    # cars do not signal, so no image shows where one will turn); "any", every route its lane
+    # allows at the next junction, each swept (what a camera can know; session 29)
+    others_routes: str = "own"
     time_margin_s: float = 1.0  # occupancy windows closer than this are a conflict
     go_accel: float = 2.0  # m/s^2 the ego's occupancy window assumes
     # m/s: the top speed of the ego's occupancy window (None: the scenario's cruise speed, the
@@ -199,24 +203,50 @@ def _vehicle_path_lanes(network, v) -> tuple[LaneIndex, list]:
     return lane_index, list(getattr(v, "route", None) or [])
 
 
-def _sweep_sim(network, v, horizon_s: float, inflate: float, step: float = 1.5
-               ) -> tuple[np.ndarray, np.ndarray] | None:
-    """The area (polygon, sim frame) a vehicle covers in the next horizon_s s along its own route
-    at its current speed, and that path (points (N, 2) from its rear), or None when it does not
-    move."""
+OTHERS_ROUTES = ("own", "any")
+
+
+def route_options(network, lane_index: LaneIndex, max_hops: int = 3) -> list[list[LaneIndex]]:
+    """Every route a vehicle on `lane_index` can take through the next branching node: the road
+    network's successors followed node by node (up to `max_hops` nodes) until a node with several
+    successors, one route (a list of (from, to, None) lane indices, RoutePath's format) per
+    successor there; one route when nothing branches within reach."""
+    node, prefix = lane_index[1], []
+    for _ in range(max_hops):
+        succ = network.graph.get(node, {})
+        if len(succ) > 1:
+            return [prefix + [(node, c, None)] for c in succ]
+        if not succ:
+            break
+        c = next(iter(succ))
+        prefix.append((node, c, None))
+        node = c
+    return [prefix]
+
+
+def _sweep_sim(network, v, horizon_s: float, inflate: float, step: float = 1.5, routes: str = "own"
+               ) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The areas (polygons, sim frame) a vehicle covers in the next horizon_s s at its current
+    speed, each with its path (points (N, 2) from its rear): one along its own route
+    (routes="own"), or one along each route its lane allows (routes="any", `route_options`);
+    empty when it does not move or is off the network."""
     dist = max(float(v.speed), 0.0) * horizon_s
     if dist < 0.5:
-        return None
-    lane_index, route = _vehicle_path_lanes(network, v)
-    try:
-        rp = RoutePath(network, [lane_index], route)
-        s0, _ = rp.locate(np.asarray(v.position))
-    except Exception:  # noqa: BLE001 - a vehicle off the network: no prediction
-        return None
-    n = max(2, int(math.ceil((dist + v.LENGTH) / step)) + 1)
-    s = np.linspace(s0 - v.LENGTH / 2, s0 + v.LENGTH / 2 + dist, n)
-    pts = rp.points(s, 0.0)
-    return ribbon_polygon(pts, v.WIDTH / 2 + inflate), pts
+        return []
+    lane_index, own = _vehicle_path_lanes(network, v)
+    options = [own] if routes == "own" else route_options(network, lane_index)
+    out = []
+    for route in options:
+        try:
+            rp = RoutePath(network, [lane_index], route)
+            s0, _ = rp.locate(np.asarray(v.position))
+        except Exception:  # noqa: BLE001 - a vehicle off the network: no prediction
+            return []
+        n = max(2, int(math.ceil((dist + v.LENGTH) / step)) + 1)
+        s = np.linspace(s0 - v.LENGTH / 2, s0 + v.LENGTH / 2 + dist, n)
+        pts = rp.points(s, 0.0)
+        out.append((ribbon_polygon(pts, v.WIDTH / 2 + inflate), pts))
+    return out
 
 
 def _time_to_cover(d: float, v0: float, a: float, v_max: float) -> float:
@@ -236,6 +266,8 @@ class CorridorOracle:
         from closed_loop.expert import scenario_of_env
 
         u = env.unwrapped
+        if config.others_routes not in OTHERS_ROUTES:
+            raise ValueError(f"others_routes must be one of {OTHERS_ROUTES}, got {config.others_routes!r}")
         self.cfg = config
         self.command = command_name(command)
         self.scenario = get_scenario(scenario) if scenario is not None else scenario_of_env(env)
@@ -411,33 +443,32 @@ class CorridorOracle:
             for idx, v, foot in cand:
                 if idx in followers:
                     continue
-                sw = _sweep_sim(self.network, v, c.predict_s, c.predict_inflate_m)
-                if sw is None:
-                    continue
-                sweep = Polygon(sim_to_ego(sw[0], ego.position, ego.heading))
-                if not sweep.is_valid:
-                    sweep = sweep.buffer(0)
-                if not sweep.intersects(ahead_ribbon):
-                    continue
-                xy = shapely.get_coordinates(sweep.intersection(ahead_ribbon))
-                if len(xy) == 0:
-                    continue
-                pts = shapely.points(xy)
-                e = shapely.line_locate_point(line, pts) + s_first  # along the ego's path
-                o_line = LineString(sim_to_ego(sw[1], ego.position, ego.heading))
-                o = shapely.line_locate_point(o_line, pts) - v.LENGTH / 2  # along its path, from its centre
-                vo = max(float(v.speed), 0.1)
-                t_o_in = max(float(o.min()) - v.LENGTH / 2, 0.0) / vo
-                t_o_out = (float(o.max()) + v.LENGTH / 2) / vo
-                t_e_in = _time_to_cover(float(e.min()) - half_l, v_e, c.go_accel, v_top)
-                t_e_out = _time_to_cover(float(e.max()) + half_l, v_e, c.go_accel, v_top)
-                if t_e_in > t_o_out + c.time_margin_s or t_o_in > t_e_out + c.time_margin_s:
-                    continue  # no conflict: one clears it before the other arrives
-                s_here = max(float(e.min()) - c.cut_margin_m, 0.0)
-                if gate is not None and float(e.min()) > gate - c.cut_margin_m:
-                    s_here = max(gate, 0.0)  # wait at the line, not inside the junction
-                elif v_e > 1.0 and s_here - half_l < stop_dist:
-                    continue  # committed: the ego cannot stop before it any more
-                if s_here < s_cut:
-                    s_cut, cut_by, cut_kind = s_here, idx, "predicted"
+                for sw_poly, sw_path in _sweep_sim(self.network, v, c.predict_s, c.predict_inflate_m,
+                                                   routes=c.others_routes):
+                    sweep = Polygon(sim_to_ego(sw_poly, ego.position, ego.heading))
+                    if not sweep.is_valid:
+                        sweep = sweep.buffer(0)
+                    if not sweep.intersects(ahead_ribbon):
+                        continue
+                    xy = shapely.get_coordinates(sweep.intersection(ahead_ribbon))
+                    if len(xy) == 0:
+                        continue
+                    pts = shapely.points(xy)
+                    e = shapely.line_locate_point(line, pts) + s_first  # along the ego's path
+                    o_line = LineString(sim_to_ego(sw_path, ego.position, ego.heading))
+                    o = shapely.line_locate_point(o_line, pts) - v.LENGTH / 2  # along its path, from its centre
+                    vo = max(float(v.speed), 0.1)
+                    t_o_in = max(float(o.min()) - v.LENGTH / 2, 0.0) / vo
+                    t_o_out = (float(o.max()) + v.LENGTH / 2) / vo
+                    t_e_in = _time_to_cover(float(e.min()) - half_l, v_e, c.go_accel, v_top)
+                    t_e_out = _time_to_cover(float(e.max()) + half_l, v_e, c.go_accel, v_top)
+                    if t_e_in > t_o_out + c.time_margin_s or t_o_in > t_e_out + c.time_margin_s:
+                        continue  # no conflict: one clears it before the other arrives
+                    s_here = max(float(e.min()) - c.cut_margin_m, 0.0)
+                    if gate is not None and float(e.min()) > gate - c.cut_margin_m:
+                        s_here = max(gate, 0.0)  # wait at the line, not inside the junction
+                    elif v_e > 1.0 and s_here - half_l < stop_dist:
+                        continue  # committed: the ego cannot stop before it any more
+                    if s_here < s_cut:
+                        s_cut, cut_by, cut_kind = s_here, idx, "predicted"
         return s_cut, cut_by, cut_kind

@@ -349,12 +349,14 @@ class ContourDiffPlanner(_MPCPlanner):
     the data-collection expert, stepped alongside, says when it would yield and where it would
     stop (`Expert.stop_m`). "oracle": the oracle's gap check (closed_loop.oracle: other vehicles'
     predicted sweeps against the route, yielded to at the stop line), its predicted cut only; the
-    image's own obstacles stay the obstacle stop line's. Both are privileged: upper bounds of what a
-    learned yield decision could give, not deployable planners."""
+    image's own obstacles stay the obstacle stop line's. "oracle_any": the same gap check with the
+    other vehicles swept along every route their lanes allow (OracleConfig.others_routes="any"):
+    no image shows where a car will turn. All three are privileged: upper bounds of what a learned
+    yield decision could give, not deployable planners."""
 
     name = "contourdiff"
     needs_frame = True
-    YIELD_SOURCES = (None, "expert", "oracle")
+    YIELD_SOURCES = (None, "expert", "oracle", "oracle_any")
 
     def __init__(self, checkpoint: str | Path | None = None, k: int | None = None, sampler: str | None = None,
                  steps: int | None = None, templates=None, policy=None, yield_source: str | None = None,
@@ -420,8 +422,9 @@ class ContourDiffPlanner(_MPCPlanner):
             from closed_loop.expert import Expert
 
             self.expert = Expert(env, self.command, self.scenario)
-        elif self.yield_source == "oracle" and self.scenario.scenario_class == "intersection":
-            self.yield_oracle = CorridorOracle(env, self.command, self.scenario, OracleConfig())
+        elif self.yield_source in ("oracle", "oracle_any") and self.scenario.scenario_class == "intersection":
+            routes = "any" if self.yield_source == "oracle_any" else "own"
+            self.yield_oracle = CorridorOracle(env, self.command, self.scenario, OracleConfig(others_routes=routes))
 
     def _stop_line(self, env) -> float | None:
         """The junction stop line for this step (front-bumper arc length, m), or None."""

@@ -129,3 +129,53 @@ def test_a_slower_crossing_makes_the_yield_labels_gap_check_wait_where_the_exper
     assert [i for i, w in enumerate(waits_slow) if w] == [23, 24, 25, 26, 27, 28]
     with pytest.raises(ValueError, match="yield_label_crossing_speed_mps"):
         CollectConfig(yield_label_crossing_speed_mps=0.0)
+
+
+def test_route_options_branch_at_the_junction():
+    from closed_loop.oracle import route_options
+
+    env = make_env(SCENARIOS["intersection"], "go_straight", 0, traffic=0.0)
+    net = env.unwrapped.road.network
+    env.close()
+    # an approach lane ends at the junction: right, straight and left
+    opts = route_options(net, ("o1", "ir1", 0))
+    assert sorted(r[-1][1] for r in opts) == ["il0", "il2", "il3"] and all(len(r) == 1 for r in opts)
+    # inside the junction the lane itself is the route; what follows does not branch within reach
+    inner = route_options(net, ("ir0", "il1", 0))
+    assert all(r[0] == ("il1", "o1", None) for r in inner)
+
+
+def test_any_route_gap_check_waits_wherever_the_own_route_one_does():
+    """With every route the others' lanes allow swept (what no image can rule out: highway-env's
+    cars do not signal), the yield labels' gap check waits on go_straight seed 0 for an oncoming car
+    that could turn left across the ego's path (its own route goes straight), at steps 0-17 where
+    the privileged check goes; over three junction episodes it never goes where that one waits,
+    nor stops further on."""
+    import math
+
+    from closed_loop.collect import CollectConfig, FrameDecisions
+    from closed_loop.expert import Expert
+
+    sc = SCENARIOS["intersection"]
+    for cmd, seed, steps in (("go_straight", 0, 30), ("turn_left", 1, 60), ("go_straight", 2, 30)):
+        env = make_env(sc, cmd, seed)
+        ex = Expert(env, cmd, sc)
+        own, any_ = FrameDecisions.start(env, cmd, sc), FrameDecisions.start(env, cmd, sc, None, "any")
+        assert own.oracle.cfg.others_routes == "own" and any_.oracle.cfg.others_routes == "any"
+        for _ in range(steps):
+            env.step(ex.act())
+            own.record(env, ex)
+            any_.record(env, ex)
+        env.close()
+        for o, a in zip(own.rows, any_.rows):
+            if not math.isnan(o[2]):
+                assert a[2] <= o[2] + 1e-9
+        if (cmd, seed) == ("go_straight", 0):
+            assert not any(not math.isnan(r[2]) for r in own.rows)
+            assert [i for i, r in enumerate(any_.rows) if not math.isnan(r[2])] == list(range(18))
+    with pytest.raises(ValueError, match="yield_label_others_routes"):
+        CollectConfig(yield_label_others_routes="mine")
+    env = make_env(sc, "go_straight", 0, traffic=0.0)
+    with pytest.raises(ValueError, match="others_routes"):
+        CorridorOracle(env, "go_straight", sc, OracleConfig(others_routes="mine"))
+    env.close()

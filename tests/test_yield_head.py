@@ -360,6 +360,17 @@ def test_yield_sources_on_the_command_line():
         contourdiff_options("contourdiff", None, None, False, "psychic")
     with pytest.raises(ValueError, match="yield_source"):
         ContourDiffPlanner(yield_source="psychic")
+    # oracle_any: the oracle's gap check with the others swept along every route their lanes allow
+    from closed_loop.scenarios import SCENARIOS, make_env
+
+    assert contourdiff_options("contourdiff", None, None, False, "oracle_any")["yield_source"] == "oracle_any"
+    env = make_env(SCENARIOS["intersection"], "go_straight", 0)
+    for source, routes in (("oracle", "own"), ("oracle_any", "any")):
+        pl = ContourDiffPlanner(yield_source=source)
+        pl.reset(env, "go_straight", 0, SCENARIOS["intersection"])
+        assert pl.yield_oracle.cfg.others_routes == routes
+        assert pl.describe()["yield_source"] == source
+    env.close()
 
 
 def test_decision_weights_balance_each_group():
