@@ -436,9 +436,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--torch-kernels", action="store_true",
                     help="contourdiff: torch's default CPU kernels instead of oneDNN's fused ones "
                          "(SamplingConfig.fast_inference; see closed_loop.run --help)")
-    ap.add_argument("--yield-source", default="none", choices=["none", "expert", "oracle", "oracle_any"],
+    ap.add_argument("--yield-source", default="none", choices=["none", "expert", "oracle", "oracle_any", "oracle_priority"],
                     help="contourdiff: where the junction stop line comes from (expert, oracle, oracle_any: privileged "
-                         "upper bounds; oracle_any sweeps the others along every route their lanes allow)")
+                         "upper bounds; oracle_any sweeps the others along every route their lanes allow, "
+                         "oracle_priority along those on which they do not give way)")
     ap.add_argument("--planner-set", action="append", default=[], metavar="KEY=VALUE",
                     help="the MPC planners (contourdiff, oracle, lane): a corridor_planner.PlannerConfig field by "
                          "dotted name, e.g. selector.stop_quantile=0.2 (repeatable; recorded in the config)")

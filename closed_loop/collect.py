@@ -3,7 +3,7 @@
     python -m closed_loop.collect --out DIR --episodes N --seed S [--workers W] [--commands ...]
                                   [--traffic X] [--randomize-appearance] [--lane-change-delay LO HI]
                                   [--stop-at-line SHARE] [--line-hold LO HI] [--stationary-stride K]
-                                  [--conflict-window S] [--yield-label-crossing-speed V] [--yield-label-routes own|any]
+                                  [--conflict-window S] [--yield-label-crossing-speed V] [--yield-label-routes own|any|priority]
                                   [--history-lag STEPS]
 
 Episode i (0-based) drives the i-th command of a repeating schedule (lane changes, whose episodes
@@ -104,8 +104,9 @@ class CollectConfig:
         v = self.yield_label_crossing_speed_mps
         if v is not None and not (v > 0.0 and math.isfinite(v)):
             raise ValueError(f"yield_label_crossing_speed_mps must be a finite speed > 0 m/s or None, got {v!r}")
-        if self.yield_label_others_routes not in ("own", "any"):
-            raise ValueError(f"yield_label_others_routes must be 'own' or 'any', got {self.yield_label_others_routes!r}")
+        if self.yield_label_others_routes not in ("own", "any", "priority"):
+            raise ValueError(f"yield_label_others_routes must be 'own', 'any' or 'priority', "
+                             f"got {self.yield_label_others_routes!r}")
         lag = self.history_lag_steps
         if isinstance(lag, bool) or not isinstance(lag, (int, np.integer)) or lag < 0:
             raise ValueError(f"history_lag_steps must be an integer >= 0 (policy steps), got {lag!r}")
@@ -550,10 +551,10 @@ def add_label_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--yield-label-crossing-speed", type=float, default=None, metavar="V",
                     help="the yield labels' gap check assumes the ego crosses a junction at <= V m/s "
                          "(default: the scenario's cruise speed, the expert's crossing)")
-    ap.add_argument("--yield-label-routes", choices=["own", "any"], default="own",
+    ap.add_argument("--yield-label-routes", choices=["own", "any", "priority"], default="own",
                     help="the yield labels' gap check sweeps the other vehicles along their own routes (own, "
                          "privileged: no image shows where a car will turn) or along every route their lanes "
-                         "allow (any; default %(default)s)")
+                         "allow (any), or along those on which they do not give way (priority; default %(default)s)")
     ap.add_argument("--history-lag", type=int, default=0, metavar="STEPS",
                     help="also store each logged frame's image from STEPS policy steps earlier (prev_image: "
                          "what a yield head that sees motion trains on; default 0: none)")

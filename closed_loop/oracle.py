@@ -61,7 +61,9 @@ class OracleConfig:
     predict_inflate_m: float = 0.3  # sweeps are this much wider than the vehicle on each side
     # whose routes the sweeps follow: "own", each vehicle's own route (privileged: highway-env's
     # cars do not signal, so no image shows where one will turn); "any", every route its lane
-    # allows at the next junction, each swept (what a camera can know; session 29)
+    # allows at the next junction, each swept (what a camera can know; session 29); "priority",
+    # those of them on which it does not give way to the ego (its junction lane's priority is not
+    # below the ego's: the right of way, which the map shows)
     others_routes: str = "own"
     time_margin_s: float = 1.0  # occupancy windows closer than this are a conflict
     go_accel: float = 2.0  # m/s^2 the ego's occupancy window assumes
@@ -203,7 +205,7 @@ def _vehicle_path_lanes(network, v) -> tuple[LaneIndex, list]:
     return lane_index, list(getattr(v, "route", None) or [])
 
 
-OTHERS_ROUTES = ("own", "any")
+OTHERS_ROUTES = ("own", "any", "priority")
 
 
 def route_options(network, lane_index: LaneIndex, max_hops: int = 3) -> list[list[LaneIndex]]:
@@ -224,17 +226,35 @@ def route_options(network, lane_index: LaneIndex, max_hops: int = 3) -> list[lis
     return [prefix]
 
 
-def _sweep_sim(network, v, horizon_s: float, inflate: float, step: float = 1.5, routes: str = "own"
-               ) -> list[tuple[np.ndarray, np.ndarray]]:
+def _route_priority(network, lane_index: LaneIndex, route: list) -> int:
+    """The lowest lane priority (highway-env's `AbstractLane.priority`, 0 when unset) on a route
+    from `lane_index` on: where a car on it gives way at a regulated junction."""
+    lanes = [tuple(lane_index)] + [(a, b, 0) for a, b, _ in route]
+    prios = []
+    for ln in lanes:
+        try:
+            prios.append(int(getattr(network.get_lane(ln), "priority", 0)))
+        except (KeyError, IndexError):
+            break
+    return min(prios) if prios else 0
+
+
+def _sweep_sim(network, v, horizon_s: float, inflate: float, step: float = 1.5, routes: str = "own",
+               ego_priority: int | None = None) -> list[tuple[np.ndarray, np.ndarray]]:
     """The areas (polygons, sim frame) a vehicle covers in the next horizon_s s at its current
     speed, each with its path (points (N, 2) from its rear): one along its own route
-    (routes="own"), or one along each route its lane allows (routes="any", `route_options`);
-    empty when it does not move or is off the network."""
+    (routes="own"), or one along each route its lane allows (routes="any", `route_options`), or
+    along those of them on which it does not give way to the ego (routes="priority": a route
+    whose junction lane has a lower priority than `ego_priority`, the ego's junction lane's, is
+    left out: highway-env's regulated road makes such a car yield); empty when it does not move
+    or is off the network."""
     dist = max(float(v.speed), 0.0) * horizon_s
     if dist < 0.5:
         return []
     lane_index, own = _vehicle_path_lanes(network, v)
     options = [own] if routes == "own" else route_options(network, lane_index)
+    if routes == "priority" and ego_priority is not None:
+        options = [r for r in options if _route_priority(network, lane_index, r) >= ego_priority]
     out = []
     for route in options:
         try:
@@ -279,6 +299,7 @@ class CorridorOracle:
         self.lane_change_offset = LANE_CHANGE_OFFSET.get(self.command, 0) if config.lane_change else 0
         self.destination = INTERSECTION_DESTINATIONS.get(self.command)
         self.stop_line_s: float | None = None
+        self.ego_priority: int | None = None
         if self.destination is not None:
             nodes = self.network.shortest_path(start[1], self.destination)
             if not nodes:
@@ -289,6 +310,8 @@ class CorridorOracle:
             self.path = RoutePath(self.network, lanes, extend=False)
             self.kind = "route"
             self.stop_line_s = self.path.start_s[1]  # the junction's entry on the route
+            # the ego's junction lane's priority (others_routes="priority")
+            self.ego_priority = int(getattr(self.network.get_lane(lanes[1]), "priority", 0))
         else:
             self.path = RoutePath(self.network, [start])
             self.kind = "lane"
@@ -444,7 +467,7 @@ class CorridorOracle:
                 if idx in followers:
                     continue
                 for sw_poly, sw_path in _sweep_sim(self.network, v, c.predict_s, c.predict_inflate_m,
-                                                   routes=c.others_routes):
+                                                   routes=c.others_routes, ego_priority=self.ego_priority):
                     sweep = Polygon(sim_to_ego(sw_poly, ego.position, ego.heading))
                     if not sweep.is_valid:
                         sweep = sweep.buffer(0)

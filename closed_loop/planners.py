@@ -351,12 +351,13 @@ class ContourDiffPlanner(_MPCPlanner):
     predicted sweeps against the route, yielded to at the stop line), its predicted cut only; the
     image's own obstacles stay the obstacle stop line's. "oracle_any": the same gap check with the
     other vehicles swept along every route their lanes allow (OracleConfig.others_routes="any"):
-    no image shows where a car will turn. All three are privileged: upper bounds of what a learned
+    no image shows where a car will turn. "oracle_priority": every route except those on which the
+    other car gives way to the ego (OracleConfig.others_routes="priority"). All four are privileged: upper bounds of what a learned
     yield decision could give, not deployable planners."""
 
     name = "contourdiff"
     needs_frame = True
-    YIELD_SOURCES = (None, "expert", "oracle", "oracle_any")
+    YIELD_SOURCES = (None, "expert", "oracle", "oracle_any", "oracle_priority")
 
     def __init__(self, checkpoint: str | Path | None = None, k: int | None = None, sampler: str | None = None,
                  steps: int | None = None, templates=None, policy=None, yield_source: str | None = None,
@@ -422,8 +423,9 @@ class ContourDiffPlanner(_MPCPlanner):
             from closed_loop.expert import Expert
 
             self.expert = Expert(env, self.command, self.scenario)
-        elif self.yield_source in ("oracle", "oracle_any") and self.scenario.scenario_class == "intersection":
-            routes = "any" if self.yield_source == "oracle_any" else "own"
+        elif self.yield_source in ("oracle", "oracle_any", "oracle_priority") and \
+                self.scenario.scenario_class == "intersection":
+            routes = {"oracle": "own", "oracle_any": "any", "oracle_priority": "priority"}[self.yield_source]
             self.yield_oracle = CorridorOracle(env, self.command, self.scenario, OracleConfig(others_routes=routes))
 
     def _stop_line(self, env) -> float | None:

@@ -81,8 +81,9 @@ def contourdiff_options(planner: str, k: int | None, steps: int | None, template
         return {}
     if yield_source in (None, "none"):
         yield_source = None
-    elif yield_source not in ("expert", "oracle", "oracle_any"):
-        raise ValueError(f"--yield-source must be none, expert, oracle or oracle_any, got {yield_source!r}")
+    elif yield_source not in ("expert", "oracle", "oracle_any", "oracle_priority"):
+        raise ValueError(f"--yield-source must be none, expert, oracle, oracle_any or oracle_priority, "
+                         f"got {yield_source!r}")
     if k is not None and k < 1:
         raise ValueError(f"--k must be >= 1, got {k}")
     if steps is not None and steps < 1:
@@ -406,9 +407,10 @@ def main(argv: list[str] | None = None) -> int:
                     help="contourdiff: torch's default CPU kernels instead of oneDNN's fused linear layers and a "
                          "channels-last encoder (SamplingConfig.fast_inference; the same values to float rounding, "
                          "slower; episodes can differ, as with any rounding change)")
-    ap.add_argument("--yield-source", default="none", choices=["none", "expert", "oracle", "oracle_any"],
+    ap.add_argument("--yield-source", default="none", choices=["none", "expert", "oracle", "oracle_any", "oracle_priority"],
                     help="contourdiff: where the junction stop line comes from (expert, oracle, oracle_any: privileged "
-                         "upper bounds; oracle_any sweeps the others along every route their lanes allow)")
+                         "upper bounds; oracle_any sweeps the others along every route their lanes allow, "
+                         "oracle_priority along those on which they do not give way)")
     ap.add_argument("--planner-set", action="append", default=[], metavar="KEY=VALUE",
                     help="MPC planners: a corridor_planner.PlannerConfig field by dotted name, e.g. "
                          "selector.stop_quantile=0.2 or mpc.iter_budget_warm=200 (repeatable)")

@@ -175,7 +175,39 @@ def test_any_route_gap_check_waits_wherever_the_own_route_one_does():
             assert [i for i, r in enumerate(any_.rows) if not math.isnan(r[2])] == list(range(18))
     with pytest.raises(ValueError, match="yield_label_others_routes"):
         CollectConfig(yield_label_others_routes="mine")
+    assert CollectConfig(yield_label_others_routes="priority").yield_label_others_routes == "priority"
     env = make_env(sc, "go_straight", 0, traffic=0.0)
     with pytest.raises(ValueError, match="others_routes"):
         CorridorOracle(env, "go_straight", sc, OracleConfig(others_routes="mine"))
     env.close()
+
+
+def test_priority_routes_leave_out_the_routes_that_give_way():
+    """others_routes="priority" sweeps the routes on which the other car does not give way to the
+    ego (highway-env's lane priorities): for an ego going straight on the minor road (junction
+    lane priority 1), an oncoming car's left turn (priority 0) is left out, the major road's
+    turns are kept; on the expert's drive of go_straight seed 1 it waits on fewer steps than
+    "any" and on every step "own" waits."""
+    import math
+
+    from closed_loop.collect import FrameDecisions
+    from closed_loop.expert import Expert
+    from closed_loop.oracle import _route_priority, route_options
+
+    sc = SCENARIOS["intersection"]
+    env = make_env(sc, "go_straight", 1)
+    net = env.unwrapped.road.network
+    oncoming = {r[-1][1]: _route_priority(net, ("o2", "ir2", 0), r) for r in route_options(net, ("o2", "ir2", 0))}
+    major = {r[-1][1]: _route_priority(net, ("o1", "ir1", 0), r) for r in route_options(net, ("o1", "ir1", 0))}
+    assert oncoming == {"il1": 1, "il3": 0, "il0": 1} and min(major.values()) == 2
+    ex = Expert(env, "go_straight", sc)
+    fs = {m: FrameDecisions.start(env, "go_straight", sc, None, m) for m in ("own", "any", "priority")}
+    assert fs["priority"].oracle.ego_priority == 1 and fs["own"].oracle.ego_priority == 1
+    for _ in range(60):
+        env.step(ex.act())
+        for f in fs.values():
+            f.record(env, ex)
+    env.close()
+    waits = {m: {i for i, r in enumerate(f.rows) if not math.isnan(r[2])} for m, f in fs.items()}
+    assert waits["own"] <= waits["priority"] <= waits["any"]
+    assert (len(waits["own"]), len(waits["priority"]), len(waits["any"])) == (0, 12, 29)

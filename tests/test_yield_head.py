@@ -365,7 +365,7 @@ def test_yield_sources_on_the_command_line():
 
     assert contourdiff_options("contourdiff", None, None, False, "oracle_any")["yield_source"] == "oracle_any"
     env = make_env(SCENARIOS["intersection"], "go_straight", 0)
-    for source, routes in (("oracle", "own"), ("oracle_any", "any")):
+    for source, routes in (("oracle", "own"), ("oracle_any", "any"), ("oracle_priority", "priority")):
         pl = ContourDiffPlanner(yield_source=source)
         pl.reset(env, "go_straight", 0, SCENARIOS["intersection"])
         assert pl.yield_oracle.cfg.others_routes == routes
