@@ -15,9 +15,10 @@ cut `cut_margin_m` before the nearest vehicle in it:
 Which vehicles cut it: every other vehicle whose footprint overlaps the ribbon ahead of the ego's
 front bumper (vehicles beside or behind the ego are ignored: braking cannot avoid them) and, with
 `predict_s` > 0, every vehicle whose predicted sweep (the area it covers along its own route in
-the next `predict_s` s at its current speed) crosses the ribbon ahead in a conflict: the time
-window in which it occupies the crossing (constant speed) and the ego's (from its speed,
-accelerating at `go_accel` up to the cruise speed) overlap within `time_margin_s`. The corridor
+the next `predict_s` s at its current speed; with `others_routes` "any" or "priority", along each
+route its lane allows, or each one on which it does not give way) crosses the ribbon ahead in a
+conflict: the time window in which it occupies the crossing (constant speed) and the ego's (from
+its speed, accelerating at `go_accel` up to the cruise speed) overlap within `time_margin_s`. The corridor
 then ends before the crossing (the ego yields); a conflict the ego can no longer stop before with
 `commit_decel` is ignored (committed), and so are the sweeps of followers (behind the ego, same
 direction). With `predict_s` = 0 the corridor is cut at current footprints only.
