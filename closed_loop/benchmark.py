@@ -46,7 +46,7 @@ import numpy as np
 
 from closed_loop.faults import fault_label, parse_faults
 from closed_loop.metrics import wilson_interval
-from closed_loop.planners import PLANNERS
+from closed_loop.planners import PLANNERS, YIELD_SOURCE_CHOICES
 from closed_loop.scenarios import SCENARIOS
 from perception.commands import COMMANDS, command_name
 from perception.data import atomic_write_bytes
@@ -436,7 +436,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--torch-kernels", action="store_true",
                     help="contourdiff: torch's default CPU kernels instead of oneDNN's fused ones "
                          "(SamplingConfig.fast_inference; see closed_loop.run --help)")
-    ap.add_argument("--yield-source", default="none", choices=["none", "expert", "oracle", "oracle_any", "oracle_priority"],
+    ap.add_argument("--yield-source", default="none", choices=YIELD_SOURCE_CHOICES,
                     help="contourdiff: where the junction stop line comes from (expert, oracle, oracle_any: privileged "
                          "upper bounds; oracle_any sweeps the others along every route their lanes allow, "
                          "oracle_priority along those on which they do not give way)")

@@ -42,6 +42,7 @@ from perception.metrics import iou, obstacle_overlap, offroad_overlap
 
 from closed_loop.frames import others_relative, others_world, vehicle_world_pose
 from closed_loop.front_camera import FrontCamera, FrontCameraConfig
+from closed_loop.oracle import OTHERS_ROUTES
 
 FORMAT_VERSION = 1
 
@@ -76,8 +77,9 @@ class CollectConfig:
     # faster than this (None: the scenario's cruise speed, the expert's crossing)
     yield_label_crossing_speed_mps: float | None = None
     # whose routes the yield labels' gap check sweeps the other vehicles along (OracleConfig.
-    # others_routes): "own", their own (privileged: highway-env's cars do not signal), or "any",
-    # every route their lanes allow (what one image can show; session 29)
+    # others_routes): "own", their own (privileged: highway-env's cars do not signal), "any",
+    # every route their lanes allow (what one image can show), or "priority", those on which they
+    # do not give way to the ego (session 29)
     yield_label_others_routes: str = "own"
     # also store, for every logged frame, the front camera's image of this many policy steps before
     # it (`prev_image`, and its step `prev_step`; the episode's first image where the episode is
@@ -104,8 +106,8 @@ class CollectConfig:
         v = self.yield_label_crossing_speed_mps
         if v is not None and not (v > 0.0 and math.isfinite(v)):
             raise ValueError(f"yield_label_crossing_speed_mps must be a finite speed > 0 m/s or None, got {v!r}")
-        if self.yield_label_others_routes not in ("own", "any", "priority"):
-            raise ValueError(f"yield_label_others_routes must be 'own', 'any' or 'priority', "
+        if self.yield_label_others_routes not in OTHERS_ROUTES:
+            raise ValueError(f"yield_label_others_routes must be one of {OTHERS_ROUTES}, "
                              f"got {self.yield_label_others_routes!r}")
         lag = self.history_lag_steps
         if isinstance(lag, bool) or not isinstance(lag, (int, np.integer)) or lag < 0:
@@ -551,7 +553,7 @@ def add_label_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--yield-label-crossing-speed", type=float, default=None, metavar="V",
                     help="the yield labels' gap check assumes the ego crosses a junction at <= V m/s "
                          "(default: the scenario's cruise speed, the expert's crossing)")
-    ap.add_argument("--yield-label-routes", choices=["own", "any", "priority"], default="own",
+    ap.add_argument("--yield-label-routes", choices=OTHERS_ROUTES, default="own",
                     help="the yield labels' gap check sweeps the other vehicles along their own routes (own, "
                          "privileged: no image shows where a car will turn) or along every route their lanes "
                          "allow (any), or along those on which they do not give way (priority; default %(default)s)")

@@ -43,7 +43,7 @@ from closed_loop.metrics import vehicle_corners_sim
 from closed_loop.scenarios import INTERSECTION_DESTINATIONS, LANE_CHANGE_OFFSET, get_scenario
 from perception.commands import command_name
 
-__all__ = ["OracleConfig", "OracleCorridor", "RoutePath", "CorridorOracle", "ribbon_polygon"]
+__all__ = ["OracleConfig", "OracleCorridor", "RoutePath", "CorridorOracle", "OTHERS_ROUTES", "ribbon_polygon", "route_options"]
 
 LaneIndex = tuple
 

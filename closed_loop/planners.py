@@ -46,7 +46,7 @@ from perception.commands import command_name
 from perception.geometry import world_to_ego, wrap_angle
 
 __all__ = ["PLANNERS", "Planner", "ExpertPlanner", "OraclePlanner", "LanePlanner", "ContourDiffPlanner",
-           "make_planner", "context_of", "CheckpointMissing", "to_normalized_action"]
+           "make_planner", "YIELD_SOURCE_CHOICES", "context_of", "CheckpointMissing", "to_normalized_action"]
 
 PLANNERS = ("contourdiff", "oracle", "lane", "expert")
 
@@ -352,12 +352,14 @@ class ContourDiffPlanner(_MPCPlanner):
     image's own obstacles stay the obstacle stop line's. "oracle_any": the same gap check with the
     other vehicles swept along every route their lanes allow (OracleConfig.others_routes="any"):
     no image shows where a car will turn. "oracle_priority": every route except those on which the
-    other car gives way to the ego (OracleConfig.others_routes="priority"). All four are privileged: upper bounds of what a learned
-    yield decision could give, not deployable planners."""
+    other car gives way to the ego (OracleConfig.others_routes="priority"). All four are
+    privileged: upper bounds of what a learned yield decision could give, not deployable planners."""
 
     name = "contourdiff"
     needs_frame = True
-    YIELD_SOURCES = (None, "expert", "oracle", "oracle_any", "oracle_priority")
+    # the oracle's gap checks as yield sources: OracleConfig.others_routes of each
+    ORACLE_YIELD_SOURCES = {"oracle": "own", "oracle_any": "any", "oracle_priority": "priority"}
+    YIELD_SOURCES = (None, "expert", *ORACLE_YIELD_SOURCES)
 
     def __init__(self, checkpoint: str | Path | None = None, k: int | None = None, sampler: str | None = None,
                  steps: int | None = None, templates=None, policy=None, yield_source: str | None = None,
@@ -423,9 +425,8 @@ class ContourDiffPlanner(_MPCPlanner):
             from closed_loop.expert import Expert
 
             self.expert = Expert(env, self.command, self.scenario)
-        elif self.yield_source in ("oracle", "oracle_any", "oracle_priority") and \
-                self.scenario.scenario_class == "intersection":
-            routes = {"oracle": "own", "oracle_any": "any", "oracle_priority": "priority"}[self.yield_source]
+        elif self.yield_source in self.ORACLE_YIELD_SOURCES and self.scenario.scenario_class == "intersection":
+            routes = self.ORACLE_YIELD_SOURCES[self.yield_source]
             self.yield_oracle = CorridorOracle(env, self.command, self.scenario, OracleConfig(others_routes=routes))
 
     def _stop_line(self, env) -> float | None:
@@ -466,6 +467,10 @@ class ContourDiffPlanner(_MPCPlanner):
         if info.get("fallback_reason", "").startswith("exception:RuntimeError: no_frame"):
             info["fallback_reason"] = "no_frame"
         return action, info
+
+
+# the command line's --yield-source values (run, benchmark; "none": the checkpoint's yield heads)
+YIELD_SOURCE_CHOICES = ("none", *(s for s in ContourDiffPlanner.YIELD_SOURCES if s is not None))
 
 
 def make_planner(name: str, checkpoint: str | Path | None = None, **kw) -> Planner:

@@ -36,7 +36,7 @@ import numpy as np
 from closed_loop.faults import FaultInjector, fault_label, parse_faults
 from closed_loop.frames import sim_to_ego, vehicle_world_pose
 from closed_loop.metrics import footprint_offroad, footprint_time_to_collision
-from closed_loop.planners import PLANNERS, CheckpointMissing, Planner, make_planner
+from closed_loop.planners import PLANNERS, YIELD_SOURCE_CHOICES, CheckpointMissing, Planner, make_planner
 from closed_loop.scenarios import EpisodeMonitor, get_scenario, make_env, scenario_for_command, with_overrides
 from closed_loop.video import VideoWriter
 from perception.data import atomic_write_bytes
@@ -81,9 +81,8 @@ def contourdiff_options(planner: str, k: int | None, steps: int | None, template
         return {}
     if yield_source in (None, "none"):
         yield_source = None
-    elif yield_source not in ("expert", "oracle", "oracle_any", "oracle_priority"):
-        raise ValueError(f"--yield-source must be none, expert, oracle, oracle_any or oracle_priority, "
-                         f"got {yield_source!r}")
+    elif yield_source not in YIELD_SOURCE_CHOICES[1:]:
+        raise ValueError(f"--yield-source must be one of {', '.join(YIELD_SOURCE_CHOICES)}, got {yield_source!r}")
     if k is not None and k < 1:
         raise ValueError(f"--k must be >= 1, got {k}")
     if steps is not None and steps < 1:
@@ -407,7 +406,7 @@ def main(argv: list[str] | None = None) -> int:
                     help="contourdiff: torch's default CPU kernels instead of oneDNN's fused linear layers and a "
                          "channels-last encoder (SamplingConfig.fast_inference; the same values to float rounding, "
                          "slower; episodes can differ, as with any rounding change)")
-    ap.add_argument("--yield-source", default="none", choices=["none", "expert", "oracle", "oracle_any", "oracle_priority"],
+    ap.add_argument("--yield-source", default="none", choices=YIELD_SOURCE_CHOICES,
                     help="contourdiff: where the junction stop line comes from (expert, oracle, oracle_any: privileged "
                          "upper bounds; oracle_any sweeps the others along every route their lanes allow, "
                          "oracle_priority along those on which they do not give way)")
