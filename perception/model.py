@@ -298,8 +298,8 @@ class ContourDiff(nn.Module):
         self.fast_inference = bool(on)
         for b in self.blocks:
             b.fast = self.fast_inference
-        if self.fast_inference:
-            self.encoder.to(memory_format=torch.channels_last)
+        # off again: back to the default layout, so that torch's default kernels run as before
+        self.encoder.to(memory_format=torch.channels_last if self.fast_inference else torch.contiguous_format)
         return self
 
     def encode(self, images: torch.Tensor) -> ImageContext:

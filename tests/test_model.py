@@ -219,6 +219,9 @@ def test_fast_inference_gives_the_default_kernels_outputs():
     pol.sampling = replace(pol.sampling, fast_inference=False)
     plain = pol.predict(img, ["turn_left", None], k=3, seed=1)
     assert not pol._net.fast_inference and all(not b.fast for b in pol._net.blocks)
+    # switched off, the encoder's convolutions are back in the default layout (torch's kernels as before)
+    convs = [c.weight for c in pol._net.encoder.modules() if isinstance(c, torch.nn.Conv2d)]
+    assert convs and all(w.is_contiguous() for w in convs)
     err = np.abs(fast - plain).max()
     assert 0.0 <= err < 1e-5, err
     assert np.abs(plain).max() > 0.1  # real contours, not zeros
