@@ -72,7 +72,9 @@ class TrainConfig:
     # token tuning: train only these commands' token embeddings (rows of model.cmd), every other
     # weight and buffer frozen (the network in eval mode, so BatchNorm statistics stay), on the frames
     # whose training token is one of them, without command dropout. Needs init_from. The other
-    # commands and the unconditioned sampler then sample exactly what init_from samples
+    # commands and the unconditioned sampler then sample exactly what init_from samples. "none"
+    # (UNCONDITIONED), alone: the unconditioned token, trained on every frame; every command then
+    # samples exactly what init_from samples
     tune_commands: tuple[str, ...] = ()
     # noise templates made from the training labels (perception.templates)
     templates: TemplateConfig = field(default_factory=TemplateConfig)
@@ -120,16 +122,25 @@ def training_command(command: int, contour: np.ndarray, rig: CameraRig) -> int:
     return int(command) if name in m.compatible else COMMANDS.index("follow_lane")
 
 
+# the name of the "no command" token (model.NULL_COMMAND) in TrainConfig.tune_commands
+UNCONDITIONED = "none"
+
+
 def tuned_command_ids(cfg: TrainConfig) -> list[int]:
-    """TrainConfig.tune_commands as command ids (checked: known commands, a ContourDiff fine-tune)."""
+    """TrainConfig.tune_commands as token ids (checked: known commands or UNCONDITIONED, which is
+    tuned alone; a ContourDiff fine-tune)."""
     if not cfg.tune_commands:
         return []
-    bad = [c for c in cfg.tune_commands if c not in COMMANDS]
+    bad = [c for c in cfg.tune_commands if c not in COMMANDS and c != UNCONDITIONED]
     if bad:
-        raise ValueError(f"tune_commands: unknown command(s) {', '.join(bad)}; expected some of {', '.join(COMMANDS)}")
+        raise ValueError(f"tune_commands: unknown command(s) {', '.join(bad)}; expected some of "
+                         f"{', '.join(COMMANDS)}, or {UNCONDITIONED!r} (the unconditioned token) alone")
+    if UNCONDITIONED in cfg.tune_commands and len(set(cfg.tune_commands)) > 1:
+        raise ValueError(f"tune_commands: {UNCONDITIONED!r} (the unconditioned token, trained on every frame) "
+                         f"is tuned alone, not with {', '.join(c for c in cfg.tune_commands if c != UNCONDITIONED)}")
     if cfg.method != "contourdiff" or not cfg.init_from:
         raise ValueError("tune_commands tunes a ContourDiff checkpoint's tokens: needs method contourdiff and init_from")
-    return sorted({COMMANDS.index(c) for c in cfg.tune_commands})
+    return sorted({NULL_COMMAND if c == UNCONDITIONED else COMMANDS.index(c) for c in cfg.tune_commands})
 
 
 def load_split(data_dirs, cfg: TrainConfig):
@@ -264,7 +275,10 @@ class _Method:
         spi = cfg.samples_per_image
         x0 = model.normalizer.normalize(train_set["contour"][idx]).repeat_interleave(spi, 0)
         cmd = train_set["command"][idx].repeat_interleave(spi, 0)
-        drop = torch.rand(cmd.shape, generator=g) < (0.0 if cfg.tune_commands else cfg.command_dropout)
+        if UNCONDITIONED in cfg.tune_commands:  # the unconditioned token, on every frame
+            drop = torch.ones(cmd.shape, dtype=torch.bool)
+        else:
+            drop = torch.rand(cmd.shape, generator=g) < (0.0 if cfg.tune_commands else cfg.command_dropout)
         cmd = torch.where(drop, torch.full_like(cmd, NULL_COMMAND), cmd)
         t = torch.randint(0, self.sched.num_train_timesteps, (x0.shape[0],), generator=g)  # the whole range
         noise = torch.randn(x0.shape, generator=g)
@@ -465,6 +479,8 @@ def train(data_dir, run_dir: str, cfg: TrainConfig, progress: bool = True, stop_
     weights = frame_weights(train_set["command"]) if cfg.balance_commands else None
     if tune:  # only the tuned tokens' frames (balanced between them when asked, else uniform)
         on = torch.isin(torch.as_tensor(train_set["command"]).long(), torch.tensor(tune))
+        if tune == [NULL_COMMAND]:  # every frame trains the unconditioned token
+            on = torch.ones_like(on)
         if not bool(on.any()):
             raise ValueError(f"no training frame has the token of {', '.join(cfg.tune_commands)}")
         weights = (weights if weights is not None else torch.ones(len(on), dtype=torch.float64)) * on
@@ -536,7 +552,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--balance-commands", action="store_true",
                     help="draw frames so that every command is equally likely (may change on resume)")
     ap.add_argument("--tune-commands", nargs="+", default=[], metavar="COMMAND",
-                    help="train only these commands' token embeddings (all else frozen; needs --init-from)")
+                    help="train only these commands' token embeddings (all else frozen; needs --init-from); "
+                         f"{UNCONDITIONED!r} alone: the unconditioned token, on every frame")
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
     try:

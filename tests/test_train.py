@@ -5,6 +5,7 @@ import pytest
 import torch
 
 from perception.checkpoint import load_checkpoint, load_tensors
+from perception.commands import COMMANDS
 from perception.model import ModelConfig
 from perception.train import TrainConfig, train
 
@@ -227,6 +228,36 @@ def test_token_tuning_changes_only_the_tuned_commands_tokens(tiny_dataset, tmp_p
         train(str(tiny_dataset), str(tmp_path / "bad2"), replace(cfg, init_from=None), progress=False)
     with pytest.raises(ValueError, match="no training frame"):
         train(str(tiny_dataset), str(tmp_path / "bad3"), replace(cfg, tune_commands=("turn_left",)), progress=False)
+
+
+def test_tuning_the_unconditioned_token_keeps_every_command_s_samples(tiny_dataset, tmp_path):
+    """--tune-commands none: only the unconditioned token's row moves, trained on every frame, so
+    every command samples to the bit what init_from samples and the unconditioned sampler moves;
+    "none" beside a command is refused."""
+    from dataclasses import replace
+
+    from perception.model import NULL_COMMAND
+    from perception.policy import ContourDiffPolicy
+
+    base = train(str(tiny_dataset), str(tmp_path / "base"), _cfg(iters=2), progress=False)
+    cfg = replace(_cfg(iters=3), init_from=str(base), tune_commands=("none",), lr=1e-2)
+    ck = train(str(tiny_dataset), str(tmp_path / "tune_null"), cfg, progress=False)
+    w0, _, _ = load_checkpoint(base)
+    w1, c1, _ = load_checkpoint(ck)
+    for k in w0:
+        if k != "cmd.weight":
+            assert torch.equal(w0[k], w1[k]), k
+    assert torch.equal(w0["cmd.weight"][:NULL_COMMAND], w1["cmd.weight"][:NULL_COMMAND])
+    assert (w0["cmd.weight"][NULL_COMMAND] - w1["cmd.weight"][NULL_COMMAND]).abs().max() > 1e-4
+    assert c1["train"]["tune_commands"] == ["none"]
+    p0, p1 = ContourDiffPolicy.from_checkpoint(base), ContourDiffPolicy.from_checkpoint(ck)
+    img = np.random.default_rng(0).integers(0, 255, (1, *p0.image_hw, 3), dtype=np.uint8)
+    for cmd in COMMANDS:
+        assert np.array_equal(p0.predict(img, cmd, k=2, seed=3), p1.predict(img, cmd, k=2, seed=3)), cmd
+    assert not np.array_equal(p0.predict(img, None, k=2, seed=3), p1.predict(img, None, k=2, seed=3))
+    with pytest.raises(ValueError, match="alone"):
+        train(str(tiny_dataset), str(tmp_path / "bad"), replace(cfg, tune_commands=("none", "turn_left")),
+              progress=False)
 
 
 def test_validation_split_per_group_covers_every_group():
