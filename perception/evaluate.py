@@ -64,6 +64,11 @@ def summarize(rows: list[dict]) -> dict:
         by_sc[r["scenario"]].append(r)
     out["scenarios"] = {s: {"iou": _mean(v, "iou"), "dd_mean": _mean(v, "dd_mean"), "dd_std": _mean(v, "dd_std"),
                             "dd_extent": _mean(v, "dd_extent"), "frames": len(v)} for s, v in sorted(by_sc.items())}
+    by_cmd = defaultdict(list)  # the episode's command (the frame's label may not show it yet)
+    for r in rows:
+        if "command" in r:
+            by_cmd[r["command"]].append(r)
+    out["commands"] = {c: {"iou": _mean(by_cmd[c], "iou"), "frames": len(by_cmd[c])} for c in COMMANDS if by_cmd[c]}
     return out
 
 
@@ -91,6 +96,15 @@ def markdown(res: dict) -> str:
             sc = r.get("scenarios", {})
             lines.append(f"| {m} | " + " | ".join(
                 f"{f(sc[s]['iou'])} ({sc[s]['frames']})" if s in sc else "n/a" for s in scm) + " |")
+    cmm = [c for c in COMMANDS if any(c in r.get("commands", {}) for r in res["methods"].values())]
+    if cmm:
+        lines += ["", "IoU per episode command (frames; a lane-change episode's frames include the wait for a "
+                      "gap and the lane after):", "",
+                  "| method | " + " | ".join(cmm) + " |", "|---|" + "---|" * len(cmm)]
+        for m, r in res["methods"].items():
+            cc = r.get("commands", {})
+            lines.append(f"| {m} | " + " | ".join(
+                f"{f(cc[c]['iou'])} ({cc[c]['frames']})" if c in cc else "n/a" for c in cmm) + " |")
     lines += ["", "## Table II: ContourDiff sampling variants", "",
               "| variant | IoU | best-of-K IoU | obstacle overlap | off-road overlap | empty |", "|---|---|---|---|---|---|"]
     for v, r in res["variants"].items():
@@ -170,7 +184,7 @@ def evaluate(data_dir: str, out_json: str, checkpoint: str | None = None, segmen
             oh_counts += mask_counts(prob[0] > policy.obstacle_head.config.threshold, d["obstacle_mask"])
         for v, cs in outs.items():
             r = image_metrics(contours_to_masks(cs[0], H, W), d["mask"], d["obstacle_mask"], d["road_mask"])
-            r["scenario"] = sc
+            r["scenario"], r["command"] = sc, cmd
             rows[v].append(r)
         label_m = classify_contour(d["contour"], rig, fam).command
         hits = sum(classify_contour(c, rig, fam).command == cmd for c in outs["class_conditioned"][0])
@@ -183,7 +197,7 @@ def evaluate(data_dir: str, out_json: str, checkpoint: str | None = None, segmen
         for m, net in baselines.items():
             masks = masks_via_contour(net.predict_masks(torch.from_numpy(img), k=k, seed=s))[0]
             r = image_metrics(masks, d["mask"], d["obstacle_mask"], d["road_mask"])
-            r["scenario"] = sc
+            r["scenario"], r["command"] = sc, cmd
             mrows[m].append(r)
         if n % grid_every == 0 and len(grid_tiles) < 8:
             grid_tiles.append(overlay(d["image"], None, list(outs["base"][0]) + [d["contour"]], None,

@@ -26,6 +26,10 @@ def test_evaluate_writes_the_paper_tables(tiny_dataset, tmp_path):
         assert sum(s["frames"] for s in r["scenarios"].values()) == r["frames"] == 3
     assert res["methods"]["contourdiff"]["scenarios"] == res["variants"]["base"]["scenarios"]
     assert "IoU per scenario class" in out.with_suffix(".md").read_text()
+    for m, r in res["methods"].items():  # ... and per episode command: the frames add up, the mean is the frames'
+        assert sum(c["frames"] for c in r["commands"].values()) == 3
+        assert abs(sum(c["iou"] * c["frames"] for c in r["commands"].values()) / 3 - r["iou"]) < 1e-9
+    assert "IoU per episode command" in out.with_suffix(".md").read_text()
     for v in VARIANTS:
         r = res["variants"][v]
         assert set(KEYS) <= set(r) and r["scenarios"]
