@@ -2,7 +2,7 @@
 
     python benchmarks/trace_junction_wait.py --command go_straight --seed 9905 [--checkpoint CKPT] [--every 10]
                                              [--torch-threads 1] [--traffic X] [--planner-set KEY=VALUE ...]
-                                             [--gap-check]
+                                             [--gap-check [--gap-crossing-speed V]]
 
 Runs one closed-loop episode as `closed_loop.run` does (the default ContourDiff planner) and records,
 for every planning call, the plan's status, the ego's speed (m/s), the yield head's decision
@@ -16,11 +16,16 @@ the steps held by each yield decision, the longest run of "yield" decisions, and
 --gap-check: beside the yield decision, the privileged gap check of the oracle planner
 (closed_loop.oracle: the other vehicles' predicted sweeps against the command's route) at the same
 step: `gap_check` "wait" (with `gap_wait_m`, how far ahead of the ego's centre it would stop) or
-"go". Only a probe: it sees the simulator's state, and the ego drives on the model's decisions
+"go", and the oracle corridor's cut (`gap_cut`: "predicted", the gap check's wait; "footprint", a
+vehicle in the route's lanes now, before which the oracle stops; None: uncut) at `gap_cut_m`. Only a probe: it sees the simulator's state, and the ego drives on the model's decisions
 alone. The output then also counts the calls on which the model lets the ego go or keep going while
 the gap check says wait (`head_go_while_gap_waits`) and lists every resume from a wait (`resumes`:
 the step, the probability and the gap check there, and how many steps later the gap check first
-said go).
+said go), and how many calls before the episode's end the gap check last said wait
+(`gap_go_streak_at_end`, with the ego's mean speed since, `speed_since_last_wait_mps`).
+--gap-crossing-speed V: the probe's gap check assumes the ego crosses at no more than V m/s
+(`OracleConfig.crossing_speed_mps`, as `collect --yield-label-crossing-speed`) instead of
+accelerating towards the scenario's cruise speed.
 """
 from __future__ import annotations
 
@@ -37,9 +42,10 @@ from closed_loop.run import EpisodeConfig, run_episode  # noqa: E402
 
 def trace(command: str, seed: int, checkpoint: str | None = None,
           overrides: tuple[str, ...] = (), traffic: float = 1.0,
-          gap_check: bool = False) -> tuple[dict, list[dict]]:
+          gap_check: bool = False, gap_crossing_speed: float | None = None) -> tuple[dict, list[dict]]:
     """-> (the episode record, one row per planning call). gap_check: each row also holds the
-    oracle's gap check at that step (the module docstring)."""
+    oracle's gap check at that step (the module docstring), made with
+    OracleConfig(crossing_speed_mps=gap_crossing_speed)."""
     import closed_loop.planners as cpl
     from closed_loop.oracle import CorridorOracle, OracleConfig
 
@@ -50,11 +56,13 @@ def trace(command: str, seed: int, checkpoint: str | None = None,
 
     def reset(self, env):
         orig_reset(self, env)
-        self._trace_gap = CorridorOracle(env, self.command, self.scenario, OracleConfig())
+        self._trace_gap = CorridorOracle(env, self.command, self.scenario,
+                                         OracleConfig(crossing_speed_mps=gap_crossing_speed))
 
     def act(self, env, frame):
         cor = self._trace_gap.corridor(env)  # the state the model decides on, before it acts
         gap["now"] = ("wait", float(cor.length_ahead)) if cor.cut_kind == "predicted" else ("go", None)
+        gap["cut"] = (cor.cut_kind or None, float(cor.length_ahead) if cor.cut_kind else None)
         return orig_act(self, env, frame)
 
     def plan(self, *a, **k):
@@ -70,7 +78,8 @@ def trace(command: str, seed: int, checkpoint: str | None = None,
                      "candidate_lengths_m": [c.features.get("usable_length_m") for c in p.candidates]})
         if gap_check:
             g = gap.pop("now", (None, None))
-            rows[-1].update(gap_check=g[0], gap_wait_m=g[1])
+            c = gap.pop("cut", (None, None))
+            rows[-1].update(gap_check=g[0], gap_wait_m=g[1], gap_cut=c[0], gap_cut_m=c[1])
         return p
 
     cpm.CorridorPlanner.plan = plan
@@ -96,7 +105,14 @@ def gap_summary(rows: list[dict]) -> dict:
             later = next((j - i for j in range(i, len(rows)) if rows[j].get("gap_check") == "go"), None)
             resumes.append({"step": i, "yield_prob": rows[i].get("yield_prob"), "gap_check": rows[i].get("gap_check"),
                             "gap_go_after_steps": later})
-    return {"head_go_while_gap_waits": against, "resumes": resumes}
+    streak = 0
+    for r in reversed(rows):
+        if r.get("gap_check") != "go":
+            break
+        streak += 1
+    since = [r["speed_mps"] for r in rows[len(rows) - streak:] if r.get("speed_mps") is not None]
+    return {"head_go_while_gap_waits": against, "resumes": resumes, "gap_go_streak_at_end": streak,
+            "speed_since_last_wait_mps": float(sum(since) / len(since)) if since else None}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -111,11 +127,16 @@ def main(argv: list[str] | None = None) -> int:
                     help="corridor_planner.PlannerConfig override, as in closed_loop.run (repeatable)")
     ap.add_argument("--gap-check", action="store_true",
                     help="also the oracle's privileged gap check per step, and where the model goes against it")
+    ap.add_argument("--gap-crossing-speed", type=float, default=None, metavar="V",
+                    help="the probe's gap check assumes the ego crosses at no more than V m/s (default: its cruise speed)")
     args = ap.parse_args(argv)
     from closed_loop.run import set_torch_threads
 
     set_torch_threads(args.torch_threads)
-    rec, rows = trace(args.command, args.seed, args.checkpoint, tuple(args.planner_set), args.traffic, args.gap_check)
+    if args.gap_crossing_speed is not None and not (args.gap_check and args.gap_crossing_speed > 0):
+        ap.error("--gap-crossing-speed needs --gap-check and a speed > 0 m/s")
+    rec, rows = trace(args.command, args.seed, args.checkpoint, tuple(args.planner_set), args.traffic, args.gap_check,
+                      args.gap_crossing_speed)
     status, decisions, run, longest = {}, {}, 0, 0
     for r in rows:
         status[r["status"]] = status.get(r["status"], 0) + 1
@@ -125,7 +146,7 @@ def main(argv: list[str] | None = None) -> int:
         longest = max(longest, run)
     out = {"command": args.command, "seed": args.seed, "checkpoint": args.checkpoint or "shipped",
            "torch_threads": args.torch_threads, "planner_overrides": list(args.planner_set),
-           "traffic": args.traffic,
+           "traffic": args.traffic, "gap_crossing_speed_mps": args.gap_crossing_speed,
            "outcome": rec["outcome"], "steps": rec["steps"], "statuses": status, "yield_decisions": decisions,
            "longest_yield_run_steps": longest,
            **(gap_summary(rows) if args.gap_check else {}),
