@@ -61,6 +61,13 @@ class DepartureConfig:
     # it (docs/experiments/closed_loop.md, session 24)
     extend_below_mps: float = 3.0
     own_length_commands: tuple[str, ...] = ("go_straight",)
+    # commands whose extension follows an arc of the usable end's curvature (|curvature| at most
+    # arc_max_curvature, 1/m) instead of a straight line: the rest of a turn (empty: all straight)
+    arc_commands: tuple[str, ...] = ()
+    arc_max_curvature: float = 0.15
+    # a yield ("yield" / "hold") -> "go" decision of the yield gate while the car is moving slower
+    # than this (m/s) also starts a departure (0: only a resume from a standstill does)
+    moving_resume_below_mps: float = 0.0
     max_speed_mps: float = 8.0  # only while the ego is slower than this ...
     distance_m: float = 30.0  # ... and has driven less than this since it resumed
     clearance_m: float = 0.3  # the extension is at least the car's width + this each side
@@ -71,13 +78,16 @@ class DepartureConfig:
 
         object.__setattr__(self, "commands", tuple(self.commands))
         object.__setattr__(self, "own_length_commands", tuple(self.own_length_commands))
-        unknown = [c for c in self.commands + self.own_length_commands if c not in COMMANDS]
+        object.__setattr__(self, "arc_commands", tuple(self.arc_commands))
+        unknown = [c for c in self.commands + self.own_length_commands + self.arc_commands if c not in COMMANDS]
         if unknown:
             raise ValueError(f"departure.commands / own_length_commands: unknown command(s) {unknown}; known: {list(COMMANDS)}")
         if not self.min_length_m > 0:
             raise ValueError(f"departure.min_length_m must be > 0 m, not {self.min_length_m!r}")
         if self.clearance_m < 0 or self.overlap_m < 0 or self.lookahead_s < 0 or self.distance_m < 0:
             raise ValueError("departure.clearance_m, overlap_m, lookahead_s and distance_m must be >= 0")
+        if not self.arc_max_curvature >= 0 or not self.moving_resume_below_mps >= 0:
+            raise ValueError("departure.arc_max_curvature and moving_resume_below_mps must be >= 0")
 
     def reach_m(self, speed: float) -> float:
         """The usable length (m) the extension reaches at the ego's speed (m/s)."""
@@ -97,6 +107,7 @@ class Departure:
     def reset(self) -> None:
         self.left_m: float | None = None  # distance left (m); None: no departure
         self.extending = False  # it has not yet reached extend_below_mps
+        self.prev_why: str | None = None  # the yield gate's decision at the previous call
 
     def step(self, resumed: bool, command: str, context: str | None, speed: float,
              moved_m: float | None, why: str, stop_line: bool) -> str | None:
@@ -105,7 +116,10 @@ class Departure:
         (m; None: unknown), the yield gate's decision and whether a stop line binds this call ->
         "extend", "own_length" or None (no departure this call)."""
         cfg = self.cfg
-        if resumed and cfg.enabled and context in cfg.contexts and command in cfg.commands:
+        moving_go = (self.prev_why in ("yield", "hold") and why == "go"
+                     and 0.0 < float(speed) < cfg.moving_resume_below_mps)
+        self.prev_why = why
+        if (resumed or moving_go) and cfg.enabled and context in cfg.contexts and command in cfg.commands:
             self.left_m, self.extending = float(cfg.distance_m), True
         elif self.left_m is not None and moved_m is not None:
             self.left_m -= float(moved_m)
@@ -122,13 +136,16 @@ class Departure:
         return "extend" if self.extending else "own_length"
 
 
-def extend_corridor(cor: Corridor, length_m: float, cfg: DepartureConfig = DepartureConfig()) -> Corridor | None:
+def extend_corridor(cor: Corridor, length_m: float, cfg: DepartureConfig = DepartureConfig(),
+                    arc: bool = False) -> Corridor | None:
     """The corridor continued straight from its usable end until its usable length is at least
     length_m (front-bumper arc length, m), rebuilt with its own CorridorConfig; None when the
     corridor is not ok, is already that long, or the extended one is no longer (a polygon the
     union breaks). cor: ego frame, m. The extension is a rectangle along the heading at the usable
     end, centred where that section is, as wide as it (at least vehicle width + 2 clearance_m),
-    from overlap_m before the end to length_m + 1 m (the rebuilt centre line is smoothed)."""
+    from overlap_m before the end to length_m + 1 m (the rebuilt centre line is smoothed).
+    arc: the extension is a band of the same width along the arc that keeps the centre line's
+    curvature there (clipped to cfg.arc_max_curvature) instead of a rectangle."""
     if cor is None or not cor.ok or len(cor.s) < 2 or cor.usable_length >= length_m:
         return None
     s_end = float(min(cor.usable_length, cor.s[-1]))
@@ -140,9 +157,20 @@ def extend_corridor(cor: Corridor, length_m: float, cfg: DepartureConfig = Depar
     n = np.array([-np.sin(h), np.cos(h)])
     mid = c + 0.5 * (hi + lo) * n
     reach = float(length_m) + 1.0 - (s_end - cfg.overlap_m)
-    a, b = mid, mid + reach * t
-    rect = Polygon([a - half * n, b - half * n, b + half * n, a + half * n])
-    merged = shapely.union(cor.polygon, rect)
+    if arc:
+        k = float(np.clip(np.interp(max(s_end - cfg.overlap_m, 0.0), cor.s, cor.curvature),
+                          -cfg.arc_max_curvature, cfg.arc_max_curvature))
+        u = np.linspace(0.0, reach, max(int(np.ceil(reach / 0.5)) + 1, 2))
+        yaw = h + k * u  # constant curvature: heading grows linearly with arc length
+        if abs(k) > 1e-9:
+            pts = mid + np.stack([(np.sin(yaw) - np.sin(h)) / k, (np.cos(h) - np.cos(yaw)) / k], 1)
+        else:
+            pts = mid + u[:, None] * t
+        band = shapely.LineString(pts).buffer(half, cap_style="flat")
+    else:
+        a, b = mid, mid + reach * t
+        band = Polygon([a - half * n, b - half * n, b + half * n, a + half * n])
+    merged = shapely.union(cor.polygon, band)
     if merged.geom_type != "Polygon":
         return None
     out = build_corridor(merged, cor.config)

@@ -872,7 +872,7 @@ class CorridorPlanner:
             elif base.usable_length >= want:
                 reach = want
             elif stop0 is None or stop0 >= want:  # an obstacle on the sample: no extension
-                ext = extend_corridor(base, want, dcfg)
+                ext = extend_corridor(base, want, dcfg, arc=cmd in dcfg.arc_commands)
                 if ext is not None:
                     stop = obstacle_stop_lengths([ext], obstacle_mask, self.rig, cfg.obstacle_stop, context)[0]
                     base, reach = ext, min(float(ext.usable_length), want, math.inf if stop is None else stop)

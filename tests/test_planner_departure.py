@@ -54,6 +54,31 @@ def test_extend_corridor_continues_the_usable_end_straight():
             DepartureConfig(**bad)
 
 
+def test_an_arc_extension_keeps_the_turn_going():
+    """arc=True: the extension keeps the usable end's curvature (a left turn of radius 10 m goes on
+    turning left), where the straight one keeps its heading; the curvature is clipped."""
+    short = build_corridor(corridor_polygon(path_poses("left_turn", 9.0, radius_m=10.0, lead_in_m=2.0), 1.3))
+    assert short.ok and short.usable_length < 9.0
+    k_end = float(np.interp(short.usable_length - 1.0, short.s, short.curvature))
+    assert 0.05 < k_end < 0.15  # it still turns at its end (smoothed, so under 1 / 10 m)
+    straight, arc = extend_corridor(short, 14.0), extend_corridor(short, 14.0, arc=True)
+    assert straight is not None and arc is not None and arc.ok and arc.usable_length >= 14.0
+    assert arc.polygon.buffer(1e-6).contains(short.polygon)
+    s = np.array([short.usable_length, 13.0])
+    h_straight, h_arc = straight.interp(s)["heading"], arc.interp(s)["heading"]
+    # heading gained over the extension: ~ curvature x length for the arc, ~0 for the straight one
+    gain = float(h_arc[1] - h_arc[0])
+    assert abs(float(h_straight[1] - h_straight[0])) < 0.08
+    assert gain == pytest.approx(k_end * (13.0 - short.usable_length), rel=0.35)
+    # the curvature is clipped: with a limit of 0 the arc is the straight extension
+    flat = extend_corridor(short, 14.0, DepartureConfig(arc_max_curvature=0.0), arc=True)
+    np.testing.assert_allclose(flat.interp(s)["heading"], h_straight, atol=1e-6)
+    with pytest.raises(ValueError, match="departure"):
+        DepartureConfig(arc_max_curvature=-0.1)
+    with pytest.raises(ValueError, match="unknown command"):
+        DepartureConfig(arc_commands=("fly",))
+
+
 def _cfg(overrides=()):
     """The default planner, resuming after two calm calls (yield_stop.resume_frames, 3 by default):
     these tests' probability sequences put the resume on call 2."""
@@ -140,3 +165,20 @@ def test_departure_applies_to_its_commands_only(rig):
     for bad in (dict(commands=("reverse",)), dict(own_length_commands=("reverse",))):
         with pytest.raises(ValueError, match="unknown command"):
             DepartureConfig(**bad)
+
+
+def test_a_moving_go_after_a_yield_departs_when_asked(rig):
+    """departure.moving_resume_below_mps: a yield -> go decision of the gate while the car still
+    moves (slower than that) starts the departure, as a resume from a standstill does; off by
+    default, and not for a go without a yield before it or a faster car."""
+    free = np.zeros((rig.height, rig.width), bool)
+    probs, speeds = [0.9, 0.1, 0.1], [2.0, 2.0, 2.0]  # slow enough to stop 3 m ahead: a yield
+    assert all(p.info["departure_m"] is None for p in _drive(rig, _cfg(), probs, free, speeds=speeds))
+    on = _cfg(["departure.moving_resume_below_mps=6", "departure.extend_below_mps=6"])
+    ps = _drive(rig, on, probs, free, speeds=speeds)
+    assert ps[0].info["departure_m"] is None  # the yield call itself
+    assert [p.info["departure_m"] for p in ps[1:]] == [pytest.approx(16.0)] * 2  # 12 m + 2 s x 2 m/s
+    assert ps[0].info["yield"]["decision"] == "yield" and ps[1].info["yield"]["decision"] == "go"
+    assert all(p.info["departure_m"] is None for p in _drive(rig, on, [0.1, 0.1], free, speeds=[2.0, 2.0]))
+    slow_only = _cfg(["departure.moving_resume_below_mps=1.5", "departure.extend_below_mps=6"])
+    assert all(p.info["departure_m"] is None for p in _drive(rig, slow_only, probs, free, speeds=speeds))
