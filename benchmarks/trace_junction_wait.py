@@ -61,7 +61,6 @@ def trace(command: str, seed: int, checkpoint: str | None = None,
 
     def act(self, env, frame):
         cor = self._trace_gap.corridor(env)  # the state the model decides on, before it acts
-        gap["now"] = ("wait", float(cor.length_ahead)) if cor.cut_kind == "predicted" else ("go", None)
         gap["cut"] = (cor.cut_kind or None, float(cor.length_ahead) if cor.cut_kind else None)
         return orig_act(self, env, frame)
 
@@ -77,9 +76,11 @@ def trace(command: str, seed: int, checkpoint: str | None = None,
                      "stop_cap_m": p.info.get("stop_cap_m"), "departure_m": p.info.get("departure_m"),
                      "candidate_lengths_m": [c.features.get("usable_length_m") for c in p.candidates]})
         if gap_check:
-            g = gap.pop("now", (None, None))
-            c = gap.pop("cut", (None, None))
-            rows[-1].update(gap_check=g[0], gap_wait_m=g[1], gap_cut=c[0], gap_cut_m=c[1])
+            seen = "cut" in gap  # the probe ran before this call
+            kind, at_m = gap.pop("cut", (None, None))
+            wait = kind == "predicted"  # the gap check's wait: a predicted conflict cuts the route
+            rows[-1].update(gap_check=("wait" if wait else "go") if seen else None,
+                            gap_wait_m=at_m if wait else None, gap_cut=kind, gap_cut_m=at_m)
         return p
 
     cpm.CorridorPlanner.plan = plan

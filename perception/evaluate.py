@@ -66,8 +66,7 @@ def summarize(rows: list[dict]) -> dict:
                             "dd_extent": _mean(v, "dd_extent"), "frames": len(v)} for s, v in sorted(by_sc.items())}
     by_cmd = defaultdict(list)  # the episode's command (the frame's label may not show it yet)
     for r in rows:
-        if "command" in r:
-            by_cmd[r["command"]].append(r)
+        by_cmd[r["command"]].append(r)
     out["commands"] = {c: {"iou": _mean(by_cmd[c], "iou"), "frames": len(by_cmd[c])} for c in COMMANDS if by_cmd[c]}
     return out
 

@@ -275,10 +275,9 @@ class _Method:
         spi = cfg.samples_per_image
         x0 = model.normalizer.normalize(train_set["contour"][idx]).repeat_interleave(spi, 0)
         cmd = train_set["command"][idx].repeat_interleave(spi, 0)
-        if UNCONDITIONED in cfg.tune_commands:  # the unconditioned token, on every frame
-            drop = torch.ones(cmd.shape, dtype=torch.bool)
-        else:
-            drop = torch.rand(cmd.shape, generator=g) < (0.0 if cfg.tune_commands else cfg.command_dropout)
+        # token tuning has no dropout, except that the unconditioned token's takes every frame
+        p_drop = 1.0 if UNCONDITIONED in cfg.tune_commands else 0.0 if cfg.tune_commands else cfg.command_dropout
+        drop = torch.rand(cmd.shape, generator=g) < p_drop
         cmd = torch.where(drop, torch.full_like(cmd, NULL_COMMAND), cmd)
         t = torch.randint(0, self.sched.num_train_timesteps, (x0.shape[0],), generator=g)  # the whole range
         noise = torch.randn(x0.shape, generator=g)
@@ -479,7 +478,7 @@ def train(data_dir, run_dir: str, cfg: TrainConfig, progress: bool = True, stop_
     weights = frame_weights(train_set["command"]) if cfg.balance_commands else None
     if tune:  # only the tuned tokens' frames (balanced between them when asked, else uniform)
         on = torch.isin(torch.as_tensor(train_set["command"]).long(), torch.tensor(tune))
-        if tune == [NULL_COMMAND]:  # every frame trains the unconditioned token
+        if UNCONDITIONED in cfg.tune_commands:  # every frame trains the unconditioned token
             on = torch.ones_like(on)
         if not bool(on.any()):
             raise ValueError(f"no training frame has the token of {', '.join(cfg.tune_commands)}")
